@@ -1,0 +1,1 @@
+"""Canonical tables → pose offsets, residuals, corrected programs (numpy only)."""

@@ -1,0 +1,1 @@
+"""MCAP → canonical Arrow tables (mm, ns); the only package that imports mcap."""

@@ -1,0 +1,6 @@
+"""posetrail: workpiece pose correction over robot-cell MCAP logs."""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+__all__ = ["__version__"]

@@ -1,0 +1,1 @@
+"""Parquet / Arrow tables → rerun recordings; the only package that imports rerun."""
