@@ -7,13 +7,13 @@ quaternions are scalar-first with ``qw >= 0``.
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 from typing import NamedTuple
 
 import pyarrow as pa
 
 
-class Status(str, Enum):
+class Status(StrEnum):
     """Closed set of per-part outcomes."""
 
     OK = "ok"
@@ -23,7 +23,7 @@ class Status(str, Enum):
     INCOMPLETE = "incomplete"
 
 
-class Method(str, Enum):
+class Method(StrEnum):
     TWO_POINT = "two_point"
     LSQ5 = "lsq5"
     LSQ6 = "lsq6"

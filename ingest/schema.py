@@ -7,12 +7,12 @@ log time; ``stamp_ns`` is the message's own timestamp. ``topic`` keeps the chann
 
 from __future__ import annotations
 
-from enum import Enum
+from enum import StrEnum
 
 import pyarrow as pa
 
 
-class Role(str, Enum):
+class Role(StrEnum):
     """What a channel carries, decided by its schema name (shared/CONTRACT.md)."""
 
     PART_EVENT = "part_event"

@@ -1,0 +1,442 @@
+"""Per-channel decoders: wire payloads of one role and encoding → canonical columns.
+
+Every decoder takes all payloads of one channel at once and returns the decoded rows
+as columns plus, for each payload, either nothing (decoded) or a reason (lost). High-
+rate robot state (TCP poses) in ROS 2 CDR is decoded in columnar batches with numpy;
+the irregular, low-rate messages go through the general path, one object per message.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.records import Schema
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
+from . import wellknown as wk
+from .schema import SCHEMAS, Role
+
+_NS = 1_000_000_000
+
+
+class MessageError(Exception):
+    """One payload could not be decoded; the text is the reason counted in the report."""
+
+
+@dataclass
+class Decoded:
+    """Columns for one channel, and the reasons for payloads that were lost."""
+
+    table: pa.Table
+    lost: Counter[str] = field(default_factory=Counter)
+
+    @property
+    def n_lost(self) -> int:
+        return sum(self.lost.values())
+
+
+# --------------------------------------------------------------------------- accessors
+class _Style:
+    """How a decoded message exposes its fields: JSON dicts, protobuf or ROS 2 objects."""
+
+    json = "json"
+    protobuf = "protobuf"
+    ros2 = "ros2"
+
+
+def _get(msg: Any, name: str) -> Any:
+    if isinstance(msg, dict):
+        if name not in msg:
+            raise MessageError(f"missing field '{name}'")
+        return msg[name]
+    try:
+        return getattr(msg, name)
+    except AttributeError as exc:
+        raise MessageError(f"missing field '{name}'") from exc
+
+
+def _num(msg: Any, name: str) -> float:
+    v = _get(msg, name)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        raise MessageError(f"field '{name}' is not a number")
+    return float(v)
+
+
+def _str(msg: Any, name: str) -> str:
+    v = _get(msg, name)
+    if not isinstance(v, str):
+        raise MessageError(f"field '{name}' is not a string")
+    return v
+
+
+def _time(msg: Any, style: str) -> int:
+    if style == _Style.ros2:
+        t = _get(msg, "header").stamp if hasattr(msg, "header") else _get(msg, "stamp")
+        return int(t.sec) * _NS + int(t.nanosec)
+    t = _get(msg, "timestamp")
+    if style == _Style.protobuf:
+        return int(t.seconds) * _NS + int(t.nanos)
+    sec, nsec = _get(t, "sec"), _get(t, "nsec")
+    if not isinstance(sec, int) or not isinstance(nsec, int):
+        raise MessageError("timestamp is not {sec, nsec} integers")
+    return sec * _NS + nsec
+
+
+def _xyz(msg: Any, scale: float = 1.0) -> tuple[float, float, float]:
+    x, y, z = _num(msg, "x") * scale, _num(msg, "y") * scale, _num(msg, "z") * scale
+    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+        raise MessageError("non-finite coordinates")
+    return x, y, z
+
+
+def _quat_wxyz(msg: Any) -> tuple[float, float, float, float]:
+    """A unit quaternion, wire order x,y,z,w → posetrail order w,x,y,z (normalised)."""
+    x, y, z, w = (_num(msg, k) for k in "xyzw")
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not math.isfinite(n) or abs(n - 1.0) > 1e-3:
+        raise MessageError("orientation is not a unit quaternion")
+    return w / n, x / n, y / n, z / n
+
+
+# --------------------------------------------------------------------------- row extractors
+Row = tuple[Any, ...]
+
+
+def _part_event(msg: Any, style: str, scale: float) -> list[Row]:
+    event = _str(msg, "event")
+    if event not in (wk.EVENT_START, wk.EVENT_END):
+        raise MessageError(f"event {event!r} is neither 'start' nor 'end'")
+    part_id = _str(msg, "part_id")
+    if not part_id:
+        raise MessageError("empty part_id")
+    return [
+        (
+            _time(msg, style),
+            part_id,
+            _str(msg, "job_id"),
+            _str(msg, "program_id"),
+            _str(msg, "fixture_id"),
+            event,
+        )
+    ]
+
+
+def _feature(msg: Any, style: str, scale: float) -> list[Row]:
+    part_id = _str(msg, "part_id")
+    if not part_id:
+        raise MessageError("empty part_id")
+    sigma = _num(msg, "sigma_mm")
+    if not math.isfinite(sigma) or sigma < 0:
+        raise MessageError("sigma_mm is negative or not finite")
+    return [
+        (
+            _time(msg, style),
+            part_id,
+            _str(msg, "feature_id"),
+            *_xyz(_get(msg, "nominal")),
+            *_xyz(_get(msg, "measured")),
+            sigma,
+            _str(msg, "sensor_id"),
+        )
+    ]
+
+
+def _program(msg: Any, style: str, scale: float) -> list[Row]:
+    t = _time(msg, style)
+    program_id = _str(msg, "program_id")
+    rows: list[Row] = []
+    for wp in _get(msg, "waypoints"):
+        pose = _get(wp, "pose")
+        index = _get(wp, "index")
+        if isinstance(index, bool) or not isinstance(index, int) or index < 0:
+            raise MessageError("waypoint index is not a non-negative integer")
+        rows.append(
+            (
+                t,
+                program_id,
+                index,
+                *_xyz(_get(pose, "position")),
+                *_quat_wxyz(_get(pose, "orientation")),
+                _str(wp, "motion"),
+                _num(wp, "speed_mm_s"),
+                _num(wp, "laser_power_w"),
+            )
+        )
+    if not rows:
+        raise MessageError("program has no waypoints")
+    return rows
+
+
+def _tcp_pose(msg: Any, style: str, scale: float) -> list[Row]:
+    frame = _get(msg, "header").frame_id if style == _Style.ros2 else _str(msg, "frame_id")
+    pose = _get(msg, "pose")
+    return [
+        (
+            _time(msg, style),
+            frame,
+            *_xyz(_get(pose, "position"), scale),
+            *_quat_wxyz(_get(pose, "orientation")),
+        )
+    ]
+
+
+def _transform(msg: Any, style: str, scale: float) -> list[Row]:
+    if style == _Style.ros2:
+        rows: list[Row] = []
+        for ts in _get(msg, "transforms"):
+            tf = _get(ts, "transform")
+            rows.append(
+                (
+                    _time(ts, style),
+                    ts.header.frame_id,
+                    _str(ts, "child_frame_id"),
+                    *_xyz(_get(tf, "translation"), scale),
+                    *_quat_wxyz(_get(tf, "rotation")),
+                )
+            )
+        return rows
+    return [
+        (
+            _time(msg, style),
+            _str(msg, "parent_frame_id"),
+            _str(msg, "child_frame_id"),
+            *_xyz(_get(msg, "translation"), scale),
+            *_quat_wxyz(_get(msg, "rotation")),
+        )
+    ]
+
+
+def _joint_state(msg: Any, style: str, scale: float) -> list[Row]:
+    t = _time(msg, style)
+    if style == _Style.ros2:
+        names = list(_get(msg, "name"))
+        pos = list(_get(msg, "position"))
+        vel = list(_get(msg, "velocity"))
+        eff = list(_get(msg, "effort"))
+        if len(pos) != len(names):
+            raise MessageError("name and position have different lengths")
+        vel = vel if len(vel) == len(names) else [None] * len(names)
+        eff = eff if len(eff) == len(names) else [None] * len(names)
+        return [(t, n, float(p), v, e) for n, p, v, e in zip(names, pos, vel, eff, strict=True)]
+    rows: list[Row] = []
+    for j in _get(msg, "joints"):
+        rows.append(
+            (
+                t,
+                _str(j, "name"),
+                _num(j, "position"),
+                _num(j, "velocity") if _has(j, "velocity") else None,
+                _num(j, "effort") if _has(j, "effort") else None,
+            )
+        )
+    return rows
+
+
+def _has(msg: Any, name: str) -> bool:
+    return name in msg if isinstance(msg, dict) else hasattr(msg, name)
+
+
+_EXTRACT: dict[Role, Callable[[Any, str, float], list[Row]]] = {
+    Role.PART_EVENT: _part_event,
+    Role.FEATURE: _feature,
+    Role.PROGRAM: _program,
+    Role.TCP_POSE: _tcp_pose,
+    Role.TRANSFORM: _transform,
+    Role.JOINT_STATE: _joint_state,
+}
+
+
+# --------------------------------------------------------------------------- payload parsers
+def _protobuf_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
+    """A parser built from the FileDescriptorSet embedded in the file (not our classes)."""
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name))
+    return cls.FromString  # type: ignore[no-any-return]
+
+
+def _json_parser(_name: str, _data: bytes) -> Callable[[bytes], Any]:
+    def parse(payload: bytes) -> Any:
+        value = json.loads(payload)
+        if not isinstance(value, dict):
+            raise MessageError("JSON payload is not an object")
+        return value
+
+    return parse
+
+
+def _ros2_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
+    schema = Schema(id=0, name=schema_name, encoding=wk.SCHEMA_ENCODING_ROS2MSG, data=schema_data)
+    decoder = Ros2DecoderFactory().decoder_for(wk.ENCODING_CDR, schema)
+    if decoder is None:
+        raise MessageError("no ROS 2 decoder for this schema")
+    return decoder  # type: ignore[no-any-return]
+
+
+_PARSERS: dict[str, Callable[[str, bytes], Callable[[bytes], Any]]] = {
+    wk.ENCODING_JSON: _json_parser,
+    wk.ENCODING_PROTOBUF: _protobuf_parser,
+    wk.ENCODING_CDR: _ros2_parser,
+}
+_STYLE = {
+    wk.ENCODING_JSON: _Style.json,
+    wk.ENCODING_PROTOBUF: _Style.protobuf,
+    wk.ENCODING_CDR: _Style.ros2,
+}
+
+
+def supported(message_encoding: str) -> bool:
+    return message_encoding in _PARSERS
+
+
+# --------------------------------------------------------------------------- columnar CDR
+_POSE_FLOATS = 7
+
+
+def _cdr_pose_stamped_columnar(
+    payloads: Sequence[bytes],
+) -> tuple[npt.NDArray[np.int64], list[str], npt.NDArray[np.float64]] | None:
+    """Decode little-endian CDR PoseStamped payloads as arrays, or None if irregular.
+
+    Layout after the 4-byte encapsulation header: int32 sec, uint32 nanosec, uint32 frame
+    length L (NUL included), L bytes, padding to 8 (relative to the body), 7 float64.
+    """
+    n = len(payloads)
+    lengths = np.fromiter((len(p) for p in payloads), dtype=np.int64, count=n)
+    if n == 0 or lengths.min() < 20:
+        return None
+    buf = np.frombuffer(b"".join(payloads), dtype=np.uint8)
+    starts = np.zeros(n, dtype=np.int64)
+    np.cumsum(lengths[:-1], out=starts[1:])
+    # Encapsulation kind CDR_LE is 0x0001 (bytes 00 01).
+    if not (np.all(buf[starts] == 0) and np.all(buf[starts + 1] == 1)):
+        return None
+    head = buf[starts[:, None] + np.arange(4, 16)].copy().view("<u4").reshape(n, 3)
+    sec = head[:, 0].view(np.int32).astype(np.int64)
+    nanosec = head[:, 1].astype(np.int64)
+    frame_len = head[:, 2].astype(np.int64)
+    body_floats = 12 + frame_len
+    float_off = 4 + ((body_floats + 7) // 8) * 8
+    if np.any(float_off + 8 * _POSE_FLOATS > lengths):
+        return None
+    values = (
+        buf[(starts + float_off)[:, None] + np.arange(8 * _POSE_FLOATS)]
+        .copy()
+        .view("<f8")
+        .reshape(n, _POSE_FLOATS)
+    )
+    # Frame ids: decode once per distinct length/content (usually one distinct value).
+    frames: list[str] = []
+    uniq_len = np.unique(frame_len)
+    if uniq_len.size == 1:
+        flen = int(uniq_len[0])
+        if flen == 0:
+            return None
+        raw = buf[(starts + 16)[:, None] + np.arange(flen - 1)] if flen > 1 else None
+        if raw is None:
+            frames = [""] * n
+        else:
+            uniq, inverse = np.unique(raw, axis=0, return_inverse=True)
+            names = [bytes(u).decode("utf-8", "replace") for u in uniq]
+            frames = [names[i] for i in inverse.ravel()]
+    else:
+        return None
+    stamp = sec * _NS + nanosec
+    return stamp, frames, values
+
+
+def _tcp_columnar(
+    payloads: Sequence[bytes], log_times: npt.NDArray[np.int64], topic: str
+) -> Decoded | None:
+    got = _cdr_pose_stamped_columnar(payloads)
+    if got is None:
+        return None
+    stamp, frames, v = got
+    pos = v[:, :3] * wk.MM_PER_M
+    qxyzw = v[:, 3:7]
+    norm = np.linalg.norm(qxyzw, axis=1)
+    finite = np.isfinite(pos).all(axis=1) & np.isfinite(norm)
+    unit = finite & (np.abs(norm - 1.0) <= 1e-3)
+    lost: Counter[str] = Counter()
+    if (~finite).any():
+        lost["non-finite coordinates"] = int((~finite).sum())
+    if (finite & ~unit).any():
+        lost["orientation is not a unit quaternion"] = int((finite & ~unit).sum())
+    keep = unit
+    q = qxyzw[keep] / norm[keep, None]
+    cols = {
+        "log_time_ns": log_times[keep],
+        "stamp_ns": stamp[keep],
+        "frame_id": pa.array(frames).filter(pa.array(keep)),
+        "x_mm": pos[keep, 0],
+        "y_mm": pos[keep, 1],
+        "z_mm": pos[keep, 2],
+        "qw": q[:, 3],
+        "qx": q[:, 0],
+        "qy": q[:, 1],
+        "qz": q[:, 2],
+        "topic": pa.array([topic] * int(keep.sum()), pa.string()),
+    }
+    schema = SCHEMAS[Role.TCP_POSE]
+    return Decoded(pa.Table.from_pydict(cols, schema=schema), lost)
+
+
+# --------------------------------------------------------------------------- entry point
+def decode_channel(
+    role: Role,
+    message_encoding: str,
+    schema_name: str,
+    schema_data: bytes,
+    topic: str,
+    log_times: npt.NDArray[np.int64],
+    payloads: Sequence[bytes],
+) -> Decoded:
+    """Decode all payloads of one channel into the role's canonical table."""
+    schema = SCHEMAS[role]
+    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_CDR:
+        fast = _tcp_columnar(payloads, log_times, topic)
+        if fast is not None:
+            return fast
+    lost: Counter[str] = Counter()
+    try:
+        parse = _PARSERS[message_encoding](schema_name, schema_data)
+    except Exception as exc:  # a broken schema loses the whole channel, with the reason
+        lost[f"schema '{schema_name}' unusable: {type(exc).__name__}: {exc}"] = len(payloads)
+        return Decoded(schema.empty_table(), lost)
+    style = _STYLE[message_encoding]
+    scale = wk.MM_PER_M if role in wk.METRE_ROLES else 1.0
+    extract = _EXTRACT[role]
+    rows: list[Row] = []
+    row_log_times: list[int] = []
+    for log_time, payload in zip(log_times.tolist(), payloads, strict=True):
+        try:
+            got = extract(parse(payload), style, scale)
+        except MessageError as exc:
+            lost[str(exc)] += 1
+            continue
+        except Exception as exc:  # malformed bytes: any decoder error means "undecodable"
+            lost[f"undecodable payload ({type(exc).__name__})"] += 1
+            continue
+        rows.extend(got)
+        row_log_times.extend([log_time] * len(got))
+    names = [f.name for f in schema if f.name not in ("log_time_ns", "topic")]
+    columns: dict[str, Any] = {"log_time_ns": row_log_times}
+    if rows:
+        for i, name in enumerate(names):
+            columns[name] = [r[i] for r in rows]
+    else:
+        for name in names:
+            columns[name] = []
+    columns["topic"] = [topic] * len(rows)
+    return Decoded(pa.Table.from_pydict(columns, schema=schema), lost)

@@ -1,0 +1,312 @@
+"""Read one MCAP log: every record accounted for, every contract channel decoded.
+
+The reader walks the file's records in order with the official ``mcap`` stream reader,
+decompressing chunks itself so that one damaged chunk (bad CRC, does not decompress)
+is skipped and counted instead of ending the read. A file cut off mid-record (a recorder
+killed mid-write) keeps everything before the cut and says where reading stopped.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+from mcap.exceptions import McapError
+from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk
+
+from . import wellknown as wk
+from .decode import decode_channel, supported
+from .errors import UnreadableLogError
+from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
+
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+@dataclass(frozen=True)
+class TopicStats:
+    topic: str
+    schema_name: str
+    message_encoding: str
+    role: Role | None
+    messages_read: int
+    messages_decoded: int
+    messages_ignored: int
+    messages_lost: int
+    reasons: tuple[tuple[str, int], ...]
+
+
+@dataclass(frozen=True)
+class FileReport:
+    """The account of one input file: read == decoded + ignored + lost."""
+
+    source_file: str
+    source_sha256: str
+    messages_read: int
+    messages_decoded: int
+    messages_ignored: int
+    messages_lost: int
+    truncated: bool
+    damaged: bool
+    stopped_at_byte: int | None
+    reader: str
+    topics: tuple[TopicStats, ...]
+    problems: tuple[str, ...] = ()
+
+    def row(self, version: str) -> dict[str, Any]:
+        return {
+            "source_file": self.source_file,
+            "source_sha256": self.source_sha256,
+            "messages_read": self.messages_read,
+            "messages_decoded": self.messages_decoded,
+            "messages_ignored": self.messages_ignored,
+            "messages_lost": self.messages_lost,
+            "truncated": self.truncated,
+            "damaged": self.damaged,
+            "stopped_at_byte": self.stopped_at_byte,
+            "reader": self.reader,
+            "posetrail_version": version,
+        }
+
+
+@dataclass(frozen=True)
+class IngestResult:
+    tables: dict[Role, pa.Table]
+    report: FileReport
+
+
+def report_tables(reports: list[FileReport], version: str) -> tuple[pa.Table, pa.Table]:
+    """The `ingest/` table (one row per file) and the per-topic accounting table."""
+    files = pa.Table.from_pylist([r.row(version) for r in reports], schema=INGEST_REPORT)
+    topics = pa.Table.from_pylist(
+        [
+            {
+                "source_file": r.source_file,
+                "topic": t.topic,
+                "schema_name": t.schema_name,
+                "message_encoding": t.message_encoding,
+                "role": t.role.value if t.role else None,
+                "messages_read": t.messages_read,
+                "messages_decoded": t.messages_decoded,
+                "messages_ignored": t.messages_ignored,
+                "messages_lost": t.messages_lost,
+                "reasons": "; ".join(f"{n}× {why}" for why, n in t.reasons),
+            }
+            for r in reports
+            for t in r.topics
+        ],
+        schema=TOPIC_REPORT,
+    )
+    return files, topics
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+@dataclass
+class _ChannelBuf:
+    channel: Channel
+    log_times: list[int] = field(default_factory=list)
+    payloads: list[bytes] = field(default_factory=list)
+
+
+@dataclass
+class _Scan:
+    schemas: dict[int, Schema] = field(default_factory=dict)
+    channels: dict[int, _ChannelBuf] = field(default_factory=dict)
+    # Messages whose channel was never defined, and messages in chunks that failed.
+    orphans: Counter[int] = field(default_factory=Counter)
+    lost_in_chunks: Counter[tuple[int, str]] = field(default_factory=Counter)
+    problems: list[str] = field(default_factory=list)
+    truncated: bool = False
+    damaged: bool = False
+    stopped_at_byte: int | None = None
+    saw_footer: bool = False
+
+
+def _records(reader: StreamReader) -> Iterator[tuple[Any, int]]:
+    stream = reader._stream  # position after each record, for stopped_at_byte
+    for record in reader.records:
+        yield record, stream.count
+
+
+def _scan(path: Path, size: int) -> _Scan:
+    scan = _Scan()
+    pending_lost: str | None = None  # reason, while MessageIndex records of a bad chunk follow
+    with path.open("rb") as fh:
+        if fh.read(len(_MAGIC)) != _MAGIC:
+            raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
+        fh.seek(0)
+        reader = StreamReader(fh, emit_chunks=True, validate_crcs=False)
+        position = len(_MAGIC)
+        it = _records(reader)
+        while True:
+            try:
+                record, position_after = next(it)
+            except StopIteration:
+                break
+            except Exception as exc:  # cut off or garbage: keep what came before
+                at_end = size - position < 64 * 1024 or isinstance(exc, EOFError)
+                scan.truncated = scan.truncated or at_end or "EndOfFile" in type(exc).__name__
+                scan.damaged = scan.damaged or not scan.truncated
+                scan.stopped_at_byte = position
+                scan.problems.append(
+                    f"reading stopped at byte {position} of {size}: {type(exc).__name__} {exc}"
+                )
+                break
+            position = position_after
+            if isinstance(record, MessageIndex):
+                if pending_lost is not None:
+                    n = len(record.records)
+                    scan.lost_in_chunks[(record.channel_id, pending_lost)] += n
+                continue
+            pending_lost = None
+            if isinstance(record, Chunk):
+                try:
+                    inner = breakup_chunk(record, validate_crc=True)
+                except (McapError, Exception) as exc:
+                    scan.damaged = True
+                    reason = f"damaged chunk at byte ~{position}: {type(exc).__name__}"
+                    scan.problems.append(reason)
+                    pending_lost = reason
+                    continue
+                for r in inner:
+                    _take(scan, r)
+                continue
+            if isinstance(record, Footer):
+                scan.saw_footer = True
+            if isinstance(record, DataEnd):
+                continue
+            _take(scan, record)
+    if not scan.saw_footer and not scan.truncated:
+        scan.truncated = True
+        scan.stopped_at_byte = position
+        scan.problems.append(f"no footer: file ends at byte {position}")
+    return scan
+
+
+def _take(scan: _Scan, record: Any) -> None:
+    if isinstance(record, Schema):
+        scan.schemas.setdefault(record.id, record)
+    elif isinstance(record, Channel):
+        if record.id not in scan.channels:
+            scan.channels[record.id] = _ChannelBuf(record)
+    elif isinstance(record, Message):
+        buf = scan.channels.get(record.channel_id)
+        if buf is None:
+            scan.orphans[record.channel_id] += 1
+        else:
+            buf.log_times.append(record.log_time)
+            buf.payloads.append(record.data)
+
+
+def read_log(path: str | os.PathLike[str]) -> IngestResult:
+    """Ingest one MCAP file into canonical tables plus its account."""
+    p = Path(path)
+    if not p.exists():
+        raise UnreadableLogError(str(p), "no such file")
+    if p.is_dir():
+        raise UnreadableLogError(str(p), "is a directory, not an MCAP file")
+    size = p.stat().st_size
+    if size < len(_MAGIC):
+        raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
+    scan = _scan(p, size)
+    digest = sha256_of(p)
+
+    parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
+    topics: list[TopicStats] = []
+    for buf in scan.channels.values():
+        ch = buf.channel
+        schema = scan.schemas.get(ch.schema_id)
+        schema_name = schema.name if schema else ""
+        role = wk.role_of(schema.encoding, schema.name) if schema else None
+        n = len(buf.payloads)
+        chunk_lost = {why: k for (cid, why), k in scan.lost_in_chunks.items() if cid == ch.id and k}
+        reasons: Counter[str] = Counter(chunk_lost)
+        decoded = ignored = lost = 0
+        if role is None:
+            ignored = n
+            if n:
+                reasons["ignored: no contract schema" if schema else "ignored: no schema"] += n
+        elif not supported(ch.message_encoding):
+            lost = n
+            reasons[f"unsupported message encoding {ch.message_encoding!r}"] += n
+        else:
+            assert schema is not None
+            got = decode_channel(
+                role,
+                ch.message_encoding,
+                schema.name,
+                schema.data,
+                ch.topic,
+                np.asarray(buf.log_times, dtype=np.int64),
+                buf.payloads,
+            )
+            parts[role].append(got.table)
+            lost = got.n_lost
+            decoded = n - lost
+            reasons.update(got.lost)
+        lost += sum(chunk_lost.values())
+        topics.append(
+            TopicStats(
+                topic=ch.topic,
+                schema_name=schema_name,
+                message_encoding=ch.message_encoding,
+                role=role,
+                messages_read=n + sum(chunk_lost.values()),
+                messages_decoded=decoded,
+                messages_ignored=ignored,
+                messages_lost=lost,
+                reasons=tuple(sorted(reasons.items(), key=lambda kv: -kv[1])),
+            )
+        )
+    # Chunk losses on channels that were never defined anywhere readable.
+    known = set(scan.channels)
+    for (cid, why), k in scan.lost_in_chunks.items():
+        if cid not in known:
+            scan.orphans[cid] += 0
+            topics.append(TopicStats(f"<channel {cid}>", "", "", None, k, 0, 0, k, ((why, k),)))
+    for cid, k in scan.orphans.items():
+        if k:
+            topics.append(
+                TopicStats(
+                    f"<channel {cid}>", "", "", None, k, 0, 0, k, (("channel never defined", k),)
+                )
+            )
+    tables = {role: _concat_sorted(role, chunks) for role, chunks in parts.items()}
+    report = FileReport(
+        source_file=str(p),
+        source_sha256=digest,
+        messages_read=sum(t.messages_read for t in topics),
+        messages_decoded=sum(t.messages_decoded for t in topics),
+        messages_ignored=sum(t.messages_ignored for t in topics),
+        messages_lost=sum(t.messages_lost for t in topics),
+        truncated=scan.truncated,
+        damaged=scan.damaged,
+        stopped_at_byte=scan.stopped_at_byte,
+        reader="stream",
+        topics=tuple(topics),
+        problems=tuple(scan.problems),
+    )
+    return IngestResult(tables, report)
+
+
+def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
+    schema = SCHEMAS[role]
+    if not chunks:
+        return schema.empty_table()
+    table = pa.concat_tables(chunks) if len(chunks) > 1 else chunks[0]
+    order = np.argsort(table.column("log_time_ns").to_numpy(), kind="stable")
+    return table.take(pa.array(order))

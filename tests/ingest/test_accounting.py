@@ -1,0 +1,126 @@
+"""Every message is decoded, ignored or lost, and the reason is named."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from mcap.writer import Writer
+
+from ingest import wellknown as wk
+from ingest.errors import UnreadableLogError
+from ingest.reader import read_log, report_tables
+from ingest.schema import Role
+from ingest.writer import write_log
+
+from .conftest import T0
+
+
+def _feature(part: str, x: float | str, *, drop: str | None = None) -> bytes:
+    msg = {
+        "timestamp": {"sec": T0 // 10**9, "nsec": 5},
+        "part_id": part,
+        "feature_id": "F1",
+        "nominal": {"x": 1.0, "y": 2.0, "z": 3.0},
+        "measured": {"x": x, "y": 2.0, "z": 3.0},
+        "sigma_mm": 0.01,
+        "sensor_id": "probe",
+    }
+    if drop:
+        del msg[drop]
+    return json.dumps(msg).encode()
+
+
+def _json_log(path: Path, payloads: list[bytes], *, extra_unknown: int = 0) -> Path:
+    with path.open("wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema(
+            "posetrail.FeatureMeasurement",
+            "jsonschema",
+            wk.json_schema_bytes("posetrail.FeatureMeasurement"),
+        )
+        ch = w.register_channel("/probe", "json", sid)
+        for i, p in enumerate(payloads):
+            w.add_message(ch, log_time=T0 + i, data=p, publish_time=T0 + i)
+        other = w.register_schema("acme.Temperature", "jsonschema", b"{}")
+        och = w.register_channel("/cell/temperature", "json", other)
+        for i in range(extra_unknown):
+            w.add_message(och, log_time=T0 + i, data=b'{"c": 21.5}', publish_time=T0 + i)
+        w.finish()
+    return path
+
+
+def test_bad_messages_are_counted_with_reasons(tmp_path: Path) -> None:
+    payloads = [
+        _feature("SN-1", 1.5),
+        _feature("SN-1", "NaN"),  # a string where a number belongs
+        json.dumps(json.loads(_feature("SN-1", 0.0)) | {"measured": {"x": None}}).encode(),
+        _feature("SN-1", 2.0, drop="sigma_mm"),
+        b"{not json",
+        _feature("", 1.0),
+    ]
+    # JSON has no NaN literal in the standard, but Python writers emit one.
+    payloads.append(_feature("SN-2", float("nan")))
+    result = read_log(_json_log(tmp_path / "bad.mcap", payloads, extra_unknown=3))
+    r = result.report
+    assert r.messages_read == 10
+    assert (r.messages_decoded, r.messages_ignored, r.messages_lost) == (1, 3, 6)
+    assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
+    probe = next(t for t in r.topics if t.topic == "/probe")
+    reasons = dict(probe.reasons)
+    assert reasons["non-finite coordinates"] == 1
+    assert reasons["missing field 'sigma_mm'"] == 1
+    assert reasons["empty part_id"] == 1
+    assert any(k.startswith("undecodable payload") for k in reasons)
+    unknown = next(t for t in r.topics if t.topic == "/cell/temperature")
+    assert unknown.messages_ignored == 3 and unknown.role is None
+    assert result.tables[Role.FEATURE].num_rows == 1
+    files, topics = report_tables([r], "test")
+    assert files.column("messages_lost").to_pylist() == [6]
+    assert "non-finite coordinates" in " ".join(topics.column("reasons").to_pylist())
+
+
+@pytest.mark.parametrize("cut_fraction", [0.3, 0.55, 0.8, 0.97])
+def test_truncated_log_keeps_complete_messages(tmp_path: Path, tables, cut_fraction) -> None:
+    full = write_log(tables, tmp_path / "full.mcap", "ros2", chunk_size=2048)
+    data = full.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * cut_fraction)])
+    whole = read_log(full).report
+    r = read_log(cut).report
+    assert r.truncated and r.stopped_at_byte is not None
+    assert r.stopped_at_byte <= len(data) * cut_fraction
+    # A cut inside the summary section (after the data) loses no message at all.
+    assert 0 < r.messages_decoded <= whole.messages_decoded
+    if cut_fraction < 0.8:
+        assert r.messages_decoded < whole.messages_decoded
+    assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
+
+
+def test_damaged_chunk_is_skipped_and_counted(tmp_path: Path, tables) -> None:
+    path = write_log(tables, tmp_path / "log.mcap", "ros2", chunk_size=4096, compression="none")
+    whole = read_log(path).report
+    data = bytearray(path.read_bytes())
+    # Flip bytes in the middle of the file: inside some chunk's records, so its CRC fails.
+    mid = len(data) // 2
+    data[mid : mid + 16] = bytes(b ^ 0xFF for b in data[mid : mid + 16])
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    r = read_log(bad).report
+    assert r.damaged
+    assert r.messages_lost > 0
+    assert r.messages_decoded < whole.messages_decoded
+    # Everything outside the damaged chunk still arrives, and nothing goes unaccounted.
+    assert r.messages_read == whole.messages_read
+    assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
+
+
+def test_not_mcap_is_an_unreadable_log(tmp_path: Path) -> None:
+    p = tmp_path / "notes.mcap"
+    p.write_bytes(b"hello world, this is not a log")
+    with pytest.raises(UnreadableLogError, match=r"notes\.mcap: not an MCAP file"):
+        read_log(p)
+    with pytest.raises(UnreadableLogError, match="no such file"):
+        read_log(tmp_path / "missing.mcap")
