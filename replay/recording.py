@@ -1,0 +1,873 @@
+"""Write one rerun recording (``.rrd``) from the correct stage's output tables.
+
+Everything is logged in millimetres. The 3-D scene lives under ``/world`` = ``{W}``
+(robot base, right-handed, z up); each part's feature points sit under a copy of the
+part's own fixture calibration ``T_W_O`` so that the transform hierarchy places points
+given in ``{O}`` (measured, fitted) and in workpiece coordinates (nominal, shown at the
+nominal pose) into ``{W}``. Paths are already in ``{W}`` and are logged without a
+transform.
+
+Two timelines: ``time`` (MCAP log time; a part's things at its ``start_ns``, executed
+TCP samples at their own ``log_time_ns``) and ``part`` (sequence = ``part_seq``). A part
+that has no ``start_ns`` is logged on ``part`` only. A part's subtree is cleared at the
+next part's index so that scrubbing shows one part at a time; the series keep history.
+
+Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_path`)::
+
+    /world                                   ViewCoordinates RIGHT_HAND_Z_UP
+    /world/fixtures/{fixture}/nominal        Transform3D T_W_O per part, TransformAxes3D
+    /world/parts/{part}                      AnyValues: ids, status, method, calibration
+    /world/parts/{part}/nominal              Transform3D T_W_O ({O} of this part)
+    /world/parts/{part}/nominal/features/nominal    Points3D, workpiece coords
+    /world/parts/{part}/nominal/features/measured   Points3D, {O}, inliers
+    /world/parts/{part}/nominal/features/outliers   Points3D, {O}, rejected points
+    /world/parts/{part}/nominal/features/residuals  Arrows3D fitted → measured, scaled
+    /world/parts/{part}/actual               Transform3D T_W_M = T_W_O · T_O_M, axes
+    /world/parts/{part}/paths/nominal        LineStrips3D, {W}
+    /world/parts/{part}/paths/corrected      LineStrips3D, {W}
+    /world/parts/{part}/paths/executed       LineStrips3D, {W} (maybe decimated)
+    /world/robot/tcp                         Points3D per executed sample, {W}
+    /metrics/fit/{rms_mm,max_mm}             Scalars per part
+    /metrics/path/{rms_mm,max_mm}            Scalars per part
+    /metrics/angles/{A_deg,B_deg,C_deg}      Scalars per part
+    /metrics/offset/{px_mm,py_mm,pz_mm}      Scalars per part
+    /metrics/deviation/executed_mm           Scalars per executed sample
+    /status                                  TextLog per part (WARN unless ok)
+    /notes/replay, /notes/lineage            TextDocument (markdown)
+"""
+
+from __future__ import annotations
+
+import json
+import uuid
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Final
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+import rerun as rr
+import rerun.blueprint as rrb
+
+from replay.errors import MissingColumnsError, ReplayError
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+Mask = npt.NDArray[np.bool_]
+
+TIMELINE_TIME: Final = "time"
+TIMELINE_PART: Final = "part"
+
+WORLD: Final = "/world"
+FIXTURES: Final = "/world/fixtures"
+PARTS: Final = "/world/parts"
+TCP: Final = "/world/robot/tcp"
+METRICS: Final = "/metrics"
+STATUS: Final = "/status"
+NOTES: Final = "/notes"
+
+DEFAULT_RESIDUAL_SCALE: Final = 100.0
+"""Residual arrows are drawn this many times their true length."""
+
+_FIXTURE_AXIS_MM: Final = 60.0
+_ACTUAL_AXIS_MM: Final = 40.0
+_EMPTY_ID: Final = "<empty>"
+_STATUS_OK: Final = "ok"
+
+# RGB, one colour per kind of thing across every part.
+_BLUE: Final = (66, 133, 244)
+_GREEN: Final = (52, 168, 83)
+_RED: Final = (234, 67, 53)
+_ORANGE: Final = (251, 140, 0)
+_GREY: Final = (158, 158, 158)
+_MAGENTA: Final = (200, 60, 200)
+
+_T_W_O_COLUMNS: Final = (
+    "T_W_O_x_mm",
+    "T_W_O_y_mm",
+    "T_W_O_z_mm",
+    "T_W_O_qw",
+    "T_W_O_qx",
+    "T_W_O_qy",
+    "T_W_O_qz",
+)
+_PART_INFO: Final = (
+    "job_id",
+    "program_id",
+    "fixture_id",
+    "status",
+    "status_reason",
+    "method",
+    "calibration",
+)
+_PARTS_REQUIRED: Final = (
+    "part_id",
+    "part_seq",
+    *_PART_INFO,
+    "start_ns",
+    "A_deg",
+    "B_deg",
+    "C_deg",
+    "px_mm",
+    "py_mm",
+    "pz_mm",
+    "qw",
+    "qx",
+    "qy",
+    "qz",
+    "fit_rms_mm",
+    "fit_max_mm",
+    "path_rms_mm",
+    "path_max_mm",
+    *_T_W_O_COLUMNS,
+)
+_FEATURES_REQUIRED: Final = (
+    "part_id",
+    "feature_id",
+    "nominal_x_mm",
+    "nominal_y_mm",
+    "nominal_z_mm",
+    "measured_x_mm",
+    "measured_y_mm",
+    "measured_z_mm",
+    "fitted_x_mm",
+    "fitted_y_mm",
+    "fitted_z_mm",
+    "residual_mm",
+    "outlier",
+)
+_PROGRAMS_REQUIRED: Final = (
+    "part_id",
+    "index",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "nominal_x_mm",
+    "nominal_y_mm",
+    "nominal_z_mm",
+)
+_PATH_REQUIRED: Final = ("part_id", "log_time_ns", "x_mm", "y_mm", "z_mm", "deviation_mm")
+
+# (entity, parts column, series name) for the per-part residual and pose series.
+_SERIES: Final = (
+    (f"{METRICS}/fit/rms_mm", "fit_rms_mm", "fit rms (mm)"),
+    (f"{METRICS}/fit/max_mm", "fit_max_mm", "fit max (mm)"),
+    (f"{METRICS}/path/rms_mm", "path_rms_mm", "path rms (mm)"),
+    (f"{METRICS}/path/max_mm", "path_max_mm", "path max (mm)"),
+    (f"{METRICS}/angles/A_deg", "A_deg", "A (deg)"),
+    (f"{METRICS}/angles/B_deg", "B_deg", "B (deg)"),
+    (f"{METRICS}/angles/C_deg", "C_deg", "C (deg)"),
+    (f"{METRICS}/offset/px_mm", "px_mm", "px (mm)"),
+    (f"{METRICS}/offset/py_mm", "py_mm", "py (mm)"),
+    (f"{METRICS}/offset/pz_mm", "pz_mm", "pz (mm)"),
+)
+_DEVIATION: Final = f"{METRICS}/deviation/executed_mm"
+
+
+@dataclass(frozen=True, slots=True)
+class RecordingSummary:
+    """What :func:`write_recording` wrote.
+
+    ``rows`` counts the rows sent per entity path (static rows included), which is what
+    a reader finds in the file's chunks for that entity. ``unmatched_rows`` counts rows of
+    ``features`` / ``programs`` / ``path`` whose ``part_id`` is not in ``parts``; they are
+    not shown.
+    """
+
+    path: Path
+    recording_id: str
+    entity_paths: tuple[str, ...]
+    rows: Mapping[str, int]
+    parts: int
+    path_samples_total: int
+    path_samples_written: int
+    path_decimated: bool
+    unmatched_rows: Mapping[str, int]
+    size_bytes: int
+
+
+def part_entity_path(part_id: str) -> str:
+    """Entity path of one part's subtree; ``part_id`` is untrusted text and escaped."""
+    return f"{PARTS}/{_escape(part_id)}"
+
+
+def fixture_entity_path(fixture_id: str) -> str:
+    """Entity path of a fixture's nominal frame ``{O}``; ``fixture_id`` is escaped."""
+    return f"{FIXTURES}/{_escape(fixture_id)}/nominal"
+
+
+def default_blueprint() -> rrb.Blueprint:
+    """3-D cell view, the residual and pose series, the status log; time panel on ``part``."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin=WORLD, name="Cell {W} (mm)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"{METRICS}/fit", name="Fit residual (mm)"),
+                rrb.TimeSeriesView(origin=f"{METRICS}/path", name="Path deviation (mm)"),
+                rrb.TimeSeriesView(origin=f"{METRICS}/angles", name="Rotation offset (deg)"),
+                rrb.TimeSeriesView(origin=f"{METRICS}/offset", name="Translation offset (mm)"),
+            ),
+            rrb.Vertical(
+                rrb.TextLogView(origin=STATUS, name="Part status"),
+                rrb.TextDocumentView(origin=NOTES, name="Notes"),
+            ),
+            column_shares=[3, 2, 2],
+        ),
+        rrb.TimePanel(timeline=TIMELINE_PART),
+        collapse_panels=False,
+    )
+
+
+def write_recording(
+    path: Path,
+    *,
+    parts: pa.Table,
+    features: pa.Table,
+    programs: pa.Table,
+    path_samples: pa.Table,
+    lineage: Mapping[str, str],
+    application_id: str = "posetrail",
+    recording_id: str | None = None,
+    max_path_points_per_part: int | None = None,
+    residual_scale: float = DEFAULT_RESIDUAL_SCALE,
+) -> RecordingSummary:
+    """Write one ``.rrd`` with every part of ``parts``; atomic (temp file, then rename).
+
+    Parameters
+    ----------
+    path
+        Output file; its directory must exist. Replaced atomically if present.
+    parts, features, programs, path_samples
+        Tables with (at least) the columns of ``correct.schema`` PARTS, FEATURES,
+        PROGRAMS, PATH that the recording shows. Rows of the last three are matched to
+        parts by ``part_id``, which must therefore be unique in ``parts``.
+    lineage
+        Provenance (posetrail version, config hash, source files, ...); stored as the
+        recording property ``lineage`` and as the ``/notes/lineage`` document.
+    recording_id
+        ``None`` derives a stable id from ``application_id``, ``lineage`` and the part
+        ids (a random one when ``lineage`` is empty), so rewriting the same inputs gives
+        the same id and the viewer does not merge different recordings.
+    max_path_points_per_part
+        Decimate each part's executed path (strip, TCP points, deviation series) to at
+        most this many samples, first and last kept, for display only; ``None`` keeps all.
+    residual_scale
+        Residual arrows are drawn this many times longer than the residual.
+
+    Raises
+    ------
+    ReplayError
+        Missing columns, duplicate ``part_id``, bad arguments, missing directory.
+    """
+    path = Path(path)
+    if max_path_points_per_part is not None and max_path_points_per_part < 2:
+        raise ReplayError(f"max_path_points_per_part must be >= 2, got {max_path_points_per_part}")
+    if not (np.isfinite(residual_scale) and residual_scale > 0):
+        raise ReplayError(f"residual_scale must be a positive number, got {residual_scale!r}")
+    if not path.parent.is_dir():
+        raise ReplayError(f"output directory does not exist: {path.parent}")
+    for name, table, required in (
+        ("parts", parts, _PARTS_REQUIRED),
+        ("features", features, _FEATURES_REQUIRED),
+        ("programs", programs, _PROGRAMS_REQUIRED),
+        ("path", path_samples, _PATH_REQUIRED),
+    ):
+        missing = set(required) - set(table.column_names)
+        if missing:
+            raise MissingColumnsError(name, missing)
+
+    shift = _Shift.build(parts, features, programs, path_samples, max_path_points_per_part)
+    rid = (
+        recording_id
+        if recording_id is not None
+        else _stable_recording_id(application_id, lineage, shift.part_id)
+    )
+
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    rec = rr.RecordingStream(application_id, recording_id=rid)
+    try:
+        try:
+            rec.set_log_time_enabled(False)
+            rec.save(tmp, default_blueprint=default_blueprint())
+            rec.send_recording_name(path.stem)
+            writer = _Writer(rec)
+            _write_all(writer, shift, lineage, residual_scale, max_path_points_per_part)
+            rec.flush()
+        finally:
+            rec.disconnect()
+        tmp.replace(path)  # os.replace: atomic within the directory
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+    return RecordingSummary(
+        path=path,
+        recording_id=rid,
+        entity_paths=tuple(sorted(writer.rows)),
+        rows=MappingProxyType(dict(writer.rows)),
+        parts=shift.n,
+        path_samples_total=shift.path_total,
+        path_samples_written=len(shift.path_kept),
+        path_decimated=shift.path_decimated,
+        unmatched_rows=MappingProxyType(dict(shift.unmatched)),
+        size_bytes=path.stat().st_size,
+    )
+
+
+# --------------------------------------------------------------------------- tables
+
+
+def _escape(text: str) -> str:
+    # An empty segment is not a valid entity path part; show a placeholder instead.
+    return str(rr.escape_entity_path_part(text if text else _EMPTY_ID))
+
+
+def _f64(table: pa.Table, name: str) -> F64:
+    col = pc.fill_null(pc.cast(table.column(name), pa.float64()), np.nan)
+    return np.asarray(col.to_numpy(), dtype=np.float64)
+
+
+def _xyz(table: pa.Table, prefix: str, suffix: str = "_mm") -> F64:
+    cols = [_f64(table, f"{prefix}{axis}{suffix}") for axis in "xyz"]
+    return np.stack(cols, axis=1) if cols[0].size else np.zeros((0, 3))
+
+
+def _strings(table: pa.Table, name: str) -> list[str]:
+    return ["" if v is None else str(v) for v in table.column(name).to_pylist()]
+
+
+def _codes(table: pa.Table, part_ids: pa.Array) -> I64:
+    """Row → index of its part in the (sorted) parts table; -1 when unknown."""
+    if table.num_rows == 0:
+        return np.zeros(0, dtype=np.int64)
+    idx = pc.fill_null(pc.index_in(table.column("part_id"), value_set=part_ids), -1)
+    return np.asarray(idx.to_numpy(), dtype=np.int64)
+
+
+@dataclass(frozen=True, slots=True)
+class _Groups:
+    """Rows of one table grouped by part: ``order[start[i]:stop[i]]`` are part i's rows."""
+
+    order: I64
+    start: I64
+    stop: I64
+
+    @staticmethod
+    def build(codes: I64, n_parts: int, key: npt.NDArray[Any] | None = None) -> _Groups:
+        keep = np.flatnonzero(codes >= 0)
+        by = codes[keep]
+        o = np.argsort(by, kind="stable") if key is None else np.lexsort((key[keep], by))
+        order = keep[o].astype(np.int64)
+        sorted_codes = by[o]
+        ids = np.arange(n_parts)
+        start = np.searchsorted(sorted_codes, ids, side="left").astype(np.int64)
+        stop = np.searchsorted(sorted_codes, ids, side="right").astype(np.int64)
+        return _Groups(order, start, stop)
+
+    def rows(self, i: int) -> I64:
+        return self.order[self.start[i] : self.stop[i]]
+
+
+def _unit_wxyz(q_wxyz: F64) -> tuple[F64, Mask]:
+    """Normalised quaternions and a mask of the usable ones (finite, non-zero)."""
+    norm = np.linalg.norm(q_wxyz, axis=1) if q_wxyz.size else np.zeros(0)
+    ok = np.isfinite(q_wxyz).all(axis=1) & (norm > 1e-9)
+    safe = np.where(ok, norm, 1.0)
+    return np.where(ok[:, None], q_wxyz / safe[:, None], np.nan), ok
+
+
+def _quat_mul_wxyz(a: F64, b: F64) -> F64:
+    """Hamilton product ``a ⊗ b`` of batched ``wxyz`` quaternions, shape (n, 4)."""
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=1,
+    )
+
+
+def _quat_rotate_wxyz(q: F64, v: F64) -> F64:
+    """Rotate vectors ``v`` (n, 3) by unit quaternions ``q`` (n, 4, ``wxyz``)."""
+    w = q[:, :1]
+    u = q[:, 1:]
+    uv = np.cross(u, v)
+    return v + 2.0 * w * uv + 2.0 * np.cross(u, uv)
+
+
+def _xyzw(q_wxyz: F64) -> F64:
+    # posetrail is scalar-first; rerun takes scalar-last: convert here, at the boundary.
+    return q_wxyz[..., [1, 2, 3, 0]]
+
+
+@dataclass(frozen=True, slots=True)
+class _Shift:
+    """The input tables as numpy arrays, parts sorted by ``part_seq``."""
+
+    n: int
+    part_id: list[str]
+    entity: list[str]
+    info: dict[str, list[str]]
+    seq: I64
+    start_ns: I64
+    has_t: Mask
+    values: dict[str, F64]
+    t_W_O: F64
+    q_W_O: F64
+    W_O_ok: Mask
+    t_W_M: F64
+    q_W_M: F64
+    W_M_ok: Mask
+    feature_id: npt.NDArray[np.object_]
+    outlier: Mask
+    nominal_O: F64  # workpiece coordinates, shown at the nominal pose, i.e. in {O}
+    measured_O: F64
+    fitted_O: F64
+    residual_mm: F64
+    feature_groups: _Groups
+    program_nominal_W: F64
+    program_corrected_W: F64
+    program_groups: _Groups
+    path_xyz: F64
+    path_t_ns: I64
+    path_dev: F64
+    path_code: I64
+    path_kept: I64  # rows of path_* to show, grouped by part, in time order
+    path_kept_groups: _Groups
+    path_total: int
+    path_decimated: bool
+    unmatched: dict[str, int]
+
+    @staticmethod
+    def build(
+        parts: pa.Table,
+        features: pa.Table,
+        programs: pa.Table,
+        path: pa.Table,
+        max_points: int | None,
+    ) -> _Shift:
+        parts = parts.take(pc.sort_indices(parts, [("part_seq", "ascending")]))
+        n = parts.num_rows
+        part_id = _strings(parts, "part_id")
+        dupes = (
+            sorted({p for p in part_id if part_id.count(p) > 1}) if n != len(set(part_id)) else []
+        )
+        if dupes:
+            raise ReplayError(
+                f"part_id not unique in parts: {', '.join(map(repr, dupes[:5]))}; "
+                "features, programs and path are matched to parts by part_id"
+            )
+        entity: list[str] = []
+        used: set[str] = set()
+        for pid, seq in zip(part_id, parts.column("part_seq").to_pylist(), strict=True):
+            name = part_entity_path(pid)
+            if name in used:  # only the empty-id placeholder can collide
+                name = part_entity_path(f"{pid or _EMPTY_ID}#{seq}")
+            used.add(name)
+            entity.append(name)
+
+        start_col = parts.column("start_ns")
+        has_t = np.asarray(pc.is_valid(start_col).to_numpy(zero_copy_only=False), dtype=np.bool_)
+        start_ns = np.asarray(pc.fill_null(start_col, 0).to_numpy(), dtype=np.int64)
+        seq_arr = np.asarray(parts.column("part_seq").to_numpy(), dtype=np.int64)
+        values = {name: _f64(parts, name) for _, name, _ in _SERIES}
+
+        # T_W_O per part, and T_W_M = T_W_O · T_O_M where p_O = R · p_M + t (CONTRACT.md).
+        t_W_O = _xyz(parts, "T_W_O_", "_mm")
+        q_W_O, W_O_ok = _unit_wxyz(
+            np.stack([_f64(parts, f"T_W_O_q{c}") for c in "wxyz"], axis=1)
+            if n
+            else np.zeros((0, 4))
+        )
+        W_O_ok &= np.isfinite(t_W_O).all(axis=1)
+        t_O_M = _xyz(parts, "p", "_mm")
+        q_O_M, O_M_ok = _unit_wxyz(
+            np.stack([_f64(parts, f"q{c}") for c in "wxyz"], axis=1) if n else np.zeros((0, 4))
+        )
+        W_M_ok = W_O_ok & O_M_ok & np.isfinite(t_O_M).all(axis=1)
+        q_W_M = _quat_mul_wxyz(q_W_O, q_O_M)
+        t_W_M = _quat_rotate_wxyz(q_W_O, t_O_M) + t_W_O
+
+        ids = pa.array(part_id, type=pa.string())
+        unmatched: dict[str, int] = {}
+
+        f_codes = _codes(features, ids)
+        unmatched["features"] = int((f_codes < 0).sum())
+        p_codes = _codes(programs, ids)
+        unmatched["programs"] = int((p_codes < 0).sum())
+        p_index = np.asarray(programs.column("index").to_numpy(), dtype=np.int64)
+
+        path_code = _codes(path, ids)
+        unmatched["path"] = int((path_code < 0).sum())
+        path_xyz = _xyz(path, "", "_mm")
+        path_t_ns = np.asarray(path.column("log_time_ns").to_numpy(), dtype=np.int64)
+        path_dev = _f64(path, "deviation_mm")
+        valid = (path_code >= 0) & np.isfinite(path_xyz).all(axis=1)
+        path_total = int(valid.sum())
+        groups = _Groups.build(np.where(valid, path_code, -1), n, path_t_ns)
+        kept = _decimate(groups, n, max_points)
+        kept_groups = _Groups.build(
+            path_code[kept], n, np.arange(len(kept))
+        )  # positions into `kept`
+        return _Shift(
+            n=n,
+            part_id=part_id,
+            entity=entity,
+            info={name: _strings(parts, name) for name in _PART_INFO},
+            seq=seq_arr,
+            start_ns=start_ns,
+            has_t=has_t,
+            values=values,
+            t_W_O=t_W_O,
+            q_W_O=q_W_O,
+            W_O_ok=W_O_ok,
+            t_W_M=t_W_M,
+            q_W_M=q_W_M,
+            W_M_ok=W_M_ok,
+            feature_id=np.array(_strings(features, "feature_id"), dtype=object),
+            outlier=np.asarray(
+                pc.fill_null(features.column("outlier"), False).to_numpy(), dtype=np.bool_
+            ),
+            nominal_O=_xyz(features, "nominal_"),
+            measured_O=_xyz(features, "measured_"),
+            fitted_O=_xyz(features, "fitted_"),
+            residual_mm=_f64(features, "residual_mm"),
+            feature_groups=_Groups.build(f_codes, n),
+            program_nominal_W=_xyz(programs, "nominal_"),
+            program_corrected_W=_xyz(programs, ""),
+            program_groups=_Groups.build(p_codes, n, p_index),
+            path_xyz=path_xyz,
+            path_t_ns=path_t_ns,
+            path_dev=path_dev,
+            path_code=path_code,
+            path_kept=kept,
+            path_kept_groups=kept_groups,
+            path_total=path_total,
+            path_decimated=len(kept) < path_total,
+            unmatched=unmatched,
+        )
+
+
+def _decimate(groups: _Groups, n_parts: int, max_points: int | None) -> I64:
+    """Rows to keep, evenly spaced within each part, first and last included."""
+    if max_points is None:
+        return groups.order
+    counts = groups.stop - groups.start
+    m = np.minimum(counts, max_points)
+    part = np.repeat(np.arange(n_parts), m)
+    offsets = np.cumsum(m) - m
+    j = np.arange(int(m.sum())) - offsets[part]
+    denom = np.maximum(m[part] - 1, 1)
+    within = (j * (counts[part] - 1)) // denom
+    return np.asarray(groups.order[groups.start[part] + within], dtype=np.int64)
+
+
+def _stable_recording_id(
+    application_id: str, lineage: Mapping[str, str], part_ids: Sequence[str]
+) -> str:
+    if not lineage:
+        return str(uuid.uuid4())
+    # The parts are in the key so that per-part recordings of one shift stay apart.
+    key = json.dumps(
+        [application_id, sorted(lineage.items()), sorted(part_ids)], ensure_ascii=False
+    )
+    return str(uuid.uuid5(uuid.NAMESPACE_URL, f"posetrail:{key}"))
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class _Writer:
+    """The recording stream plus a count of the rows sent per entity."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        self.rows: dict[str, int] = {}
+
+    def count(self, entity: str, n: int) -> None:
+        self.rows[entity] = self.rows.get(entity, 0) + n
+
+    def log(self, entity: str, archetype: Any, *extra: Any, static: bool = False) -> None:
+        self.rec.log(entity, archetype, *extra, static=static)  # one row, however many
+        self.count(entity, 1)
+
+    def at_part(self, seq: int, t_ns: int | None) -> None:
+        self.rec.reset_time()
+        self.rec.set_time(TIMELINE_PART, sequence=seq)
+        if t_ns is not None:
+            self.rec.set_time(TIMELINE_TIME, timestamp=np.datetime64(t_ns, "ns"))
+
+    def columns(self, entity: str, indexes: Sequence[Any], columns: Iterable[Any], n: int) -> None:
+        if n == 0:
+            return
+        self.rec.send_columns(entity, indexes=indexes, columns=columns)
+        self.count(entity, n)
+
+    def by_part(
+        self,
+        entity: str,
+        shift: _Shift,
+        rows: I64,
+        make: Callable[[I64], Iterable[Any]],
+    ) -> None:
+        """Send part rows ``rows`` columnar: on both timelines where the part has a start
+        time, on ``part`` alone otherwise (a null start must not become time 0)."""
+        for with_time in (True, False):
+            sel = rows[shift.has_t[rows] == with_time]
+            if sel.size == 0:
+                continue
+            idx = [rr.TimeColumn(TIMELINE_PART, sequence=shift.seq[sel])]
+            if with_time:
+                stamps = shift.start_ns[sel].astype("datetime64[ns]")
+                idx.insert(0, rr.TimeColumn(TIMELINE_TIME, timestamp=stamps))
+            self.columns(entity, idx, make(sel), int(sel.size))
+
+
+def _finite_rows(xyz: F64) -> F64:
+    return xyz[np.isfinite(xyz).all(axis=1)]
+
+
+def _write_all(
+    w: _Writer,
+    s: _Shift,
+    lineage: Mapping[str, str],
+    residual_scale: float,
+    max_points: int | None,
+) -> None:
+    w.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    _write_notes(w, s, lineage, residual_scale, max_points)
+    _write_fixtures(w, s)
+    _write_series(w, s)
+    _write_status(w, s)
+    _write_executed(w, s)
+    for i in range(s.n):
+        _write_part(w, s, i, residual_scale)
+
+
+def _write_notes(
+    w: _Writer,
+    s: _Shift,
+    lineage: Mapping[str, str],
+    residual_scale: float,
+    max_points: int | None,
+) -> None:
+    shown = {k: str(v) for k, v in lineage.items() if str(v)}  # AnyValues drops "" anyway
+    if shown:
+        w.rec.send_property("lineage", rr.AnyValues(**shown))
+        w.count("/__properties/lineage", 1)
+    rows = "\n".join(f"| {_md(k)} | {_md(v)} |" for k, v in lineage.items())
+    doc = "# Lineage\n\n| key | value |\n|---|---|\n" + rows if lineage else "# Lineage\n\nnone"
+    w.log(f"{NOTES}/lineage", rr.TextDocument(doc, media_type=rr.MediaType.MARKDOWN), static=True)
+
+    if s.path_decimated:
+        path_note = (
+            f"Executed paths are **decimated for display** to at most {max_points} samples "
+            f"per part (first and last kept): {len(s.path_kept)} of {s.path_total} samples "
+            "shown. The full data stays in the Parquet `path/` dataset."
+        )
+    else:
+        path_note = f"Executed paths: all {s.path_total} samples shown."
+    unmatched = ", ".join(f"{k}: {v}" for k, v in s.unmatched.items() if v)
+    text = (
+        "# posetrail replay\n\n"
+        "- Units: millimetres, degrees in the series; `{W}` = robot base, z up.\n"
+        "- Timelines: `part` (part_seq) and `time` (MCAP log time).\n"
+        "- Feature points sit under each part's `nominal` frame (`T_W_O`): measured and "
+        "fitted points are in `{O}`, nominal points in workpiece coordinates at the "
+        "nominal pose. `actual` is `T_W_M = T_W_O · T_O_M`.\n"
+        f"- Residual arrows (fitted → measured) are drawn **×{residual_scale:g}**; labels "
+        "give the true residual. Outliers are red.\n"
+        "- Paths: nominal grey, corrected green, executed orange.\n"
+        f"- {path_note}\n"
+        + (f"- Rows without a matching part, not shown: {unmatched}\n" if unmatched else "")
+    )
+    w.log(f"{NOTES}/replay", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
+
+
+def _md(text: str) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _write_fixtures(w: _Writer, s: _Shift) -> None:
+    fixture_ids = s.info["fixture_id"]
+    for fixture in sorted(set(fixture_ids)):
+        rows = np.flatnonzero(np.array([f == fixture for f in fixture_ids]) & s.W_O_ok)
+        if rows.size == 0:
+            continue
+        entity = fixture_entity_path(fixture)
+        w.log(entity, rr.TransformAxes3D(_FIXTURE_AXIS_MM), static=True)
+        w.by_part(
+            entity,
+            s,
+            rows,
+            lambda sel: rr.Transform3D.columns(
+                translation=s.t_W_O[sel], quaternion=_xyzw(s.q_W_O[sel])
+            ),
+        )
+
+
+def _write_series(w: _Writer, s: _Shift) -> None:
+    all_rows = np.arange(s.n)
+    for entity, column, label in _SERIES:
+        v = s.values[column]
+        rows = all_rows[np.isfinite(v)]
+        if rows.size == 0:
+            continue
+        w.log(entity, rr.SeriesLines(names=label), static=True)
+        w.by_part(entity, s, rows, _scalar_columns(v))
+
+
+def _scalar_columns(values: F64) -> Callable[[I64], Iterable[Any]]:
+    def make(sel: I64) -> Iterable[Any]:
+        return rr.Scalars.columns(scalars=values[sel])  # type: ignore[no-any-return]
+
+    return make
+
+
+def _write_status(w: _Writer, s: _Shift) -> None:
+    status, method, reason = s.info["status"], s.info["method"], s.info["status_reason"]
+    text = np.array(
+        [
+            f"{pid}: {st} [{me}]" + (f" — {re}" if re else "")
+            for pid, st, me, re in zip(s.part_id, status, method, reason, strict=True)
+        ],
+        dtype=object,
+    )
+    level = np.array(
+        [rr.TextLogLevel.INFO if st == _STATUS_OK else rr.TextLogLevel.WARN for st in status],
+        dtype=object,
+    )
+    w.by_part(
+        STATUS,
+        s,
+        np.arange(s.n),
+        lambda sel: rr.TextLog.columns(text=text[sel].tolist(), level=level[sel].tolist()),
+    )
+
+
+def _write_executed(w: _Writer, s: _Shift) -> None:
+    kept = s.path_kept
+    if kept.size == 0:
+        return
+    idx = [
+        rr.TimeColumn(TIMELINE_TIME, timestamp=s.path_t_ns[kept].astype("datetime64[ns]")),
+        rr.TimeColumn(TIMELINE_PART, sequence=s.seq[s.path_code[kept]]),
+    ]
+    w.log(TCP, rr.Points3D.from_fields(colors=[_ORANGE], radii=[-4.0]), static=True)
+    w.columns(TCP, idx, rr.Points3D.columns(positions=s.path_xyz[kept]), int(kept.size))
+
+    dev_ok = np.isfinite(s.path_dev[kept])
+    rows = kept[dev_ok]
+    if rows.size:
+        idx_dev = [
+            rr.TimeColumn(TIMELINE_TIME, timestamp=s.path_t_ns[rows].astype("datetime64[ns]")),
+            rr.TimeColumn(TIMELINE_PART, sequence=s.seq[s.path_code[rows]]),
+        ]
+        w.log(_DEVIATION, rr.SeriesLines(names="executed − corrected (mm)"), static=True)
+        w.columns(_DEVIATION, idx_dev, rr.Scalars.columns(scalars=s.path_dev[rows]), int(rows.size))
+
+
+def _write_part(w: _Writer, s: _Shift, i: int, residual_scale: float) -> None:
+    entity = s.entity[i]
+    w.at_part(int(s.seq[i]), int(s.start_ns[i]) if s.has_t[i] else None)
+    if i > 0:
+        # One part at a time in the 3-D view; the series keep the history.
+        w.log(s.entity[i - 1], rr.Clear(recursive=True))
+    w.log(
+        entity,
+        rr.AnyValues(
+            part_id=s.part_id[i],
+            part_seq=int(s.seq[i]),
+            **{name: values[i] or "-" for name, values in s.info.items()},  # "" is dropped
+        ),
+    )
+
+    if s.W_O_ok[i]:
+        frame_O = f"{entity}/nominal"
+        w.log(
+            frame_O,
+            rr.Transform3D(
+                translation=s.t_W_O[i], quaternion=rr.Quaternion(xyzw=_xyzw(s.q_W_O[i]))
+            ),
+        )
+        _write_features(w, s, i, f"{frame_O}/features", residual_scale)
+    if s.W_M_ok[i]:
+        w.log(
+            f"{entity}/actual",
+            rr.Transform3D(
+                translation=s.t_W_M[i], quaternion=rr.Quaternion(xyzw=_xyzw(s.q_W_M[i]))
+            ),
+            rr.TransformAxes3D(_ACTUAL_AXIS_MM),
+        )
+
+    prog = s.program_groups.rows(i)
+    for name, xyz, colour in (
+        ("nominal", s.program_nominal_W, _GREY),
+        ("corrected", s.program_corrected_W, _GREEN),
+    ):
+        strip = _finite_rows(xyz[prog])
+        if len(strip) >= 2:
+            w.log(f"{entity}/paths/{name}", rr.LineStrips3D([strip], colors=[colour]))
+
+    executed = s.path_xyz[s.path_kept[s.path_kept_groups.rows(i)]]
+    if len(executed) >= 2:
+        w.log(f"{entity}/paths/executed", rr.LineStrips3D([executed], colors=[_ORANGE]))
+
+
+def _write_features(w: _Writer, s: _Shift, i: int, base: str, residual_scale: float) -> None:
+    rows = s.feature_groups.rows(i)
+    if rows.size == 0:
+        return
+    fid = s.feature_id[rows]
+    outlier = s.outlier[rows]
+    nominal = s.nominal_O[rows]
+    measured = s.measured_O[rows]
+    fitted = s.fitted_O[rows]
+    residual = s.residual_mm[rows]
+
+    ok = np.isfinite(nominal).all(axis=1)
+    if ok.any():
+        w.log(
+            f"{base}/nominal",
+            rr.Points3D(nominal[ok], labels=fid[ok].tolist(), colors=[_BLUE]),
+        )
+    m_ok = np.isfinite(measured).all(axis=1)
+    inl, out = m_ok & ~outlier, m_ok & outlier
+    if inl.any():
+        w.log(
+            f"{base}/measured",
+            rr.Points3D(measured[inl], labels=fid[inl].tolist(), colors=[_GREEN]),
+        )
+    if out.any():
+        w.log(
+            f"{base}/outliers",
+            rr.Points3D(
+                measured[out],
+                labels=[f"{f} (outlier)" for f in fid[out]],
+                colors=[_RED],
+            ),
+        )
+    a_ok = m_ok & np.isfinite(fitted).all(axis=1)
+    if a_ok.any():
+        res = np.where(np.isfinite(residual), residual, np.linalg.norm(measured - fitted, axis=1))
+        colours = np.where(outlier[a_ok, None], _RED, _MAGENTA).astype(np.uint8)
+        w.log(
+            f"{base}/residuals",
+            rr.Arrows3D(
+                origins=fitted[a_ok],
+                vectors=(measured[a_ok] - fitted[a_ok]) * residual_scale,
+                labels=[
+                    f"{f} {r:.3f} mm (×{residual_scale:g})"
+                    for f, r in zip(fid[a_ok], res[a_ok], strict=True)
+                ],
+                colors=colours,
+            ),
+        )

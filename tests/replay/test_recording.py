@@ -1,0 +1,285 @@
+"""write_recording: through the real rerun writer, read back with rerun.chunk.RrdReader."""
+
+from __future__ import annotations
+
+import math
+import re
+import subprocess
+import sys
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from rerun.chunk import RrdReader
+
+from correct import schema
+from replay import (
+    MissingColumnsError,
+    RecordingSummary,
+    ReplayError,
+    fixture_entity_path,
+    part_entity_path,
+    write_recording,
+)
+from tests.replay.builders import NASTY_ID, Tables, build_tables, part_row
+
+RERUN = Path(sys.executable).parent / "rerun"
+LINEAGE = {"posetrail_version": "0.1.0", "config_hash": "cfg0", "source_file": "shift.mcap"}
+P1 = part_entity_path("P-1")
+NASTY = part_entity_path(NASTY_ID)
+P3 = part_entity_path("P-3")
+
+
+def _write(tmp_path: Path, tables: Tables, **kw: Any) -> RecordingSummary:
+    return write_recording(tmp_path / "shift.rrd", **tables.kwargs(), lineage=LINEAGE, **kw)
+
+
+def _batches(path: Path) -> dict[str, list[pa.RecordBatch]]:
+    out: dict[str, list[pa.RecordBatch]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        out[chunk.entity_path].append(chunk.to_record_batch())
+    return out
+
+
+def _column(batches: list[pa.RecordBatch], name: str) -> list[Any]:
+    """All cells of one component over an entity's chunks, ordered by `part` then row."""
+    rows: list[tuple[int, Any]] = []
+    for b in batches:
+        if name in b.schema.names:
+            seq = b.column("part").to_pylist() if "part" in b.schema.names else [-1] * b.num_rows
+            rows.extend(zip(seq, b.column(name).to_pylist(), strict=True))
+    return [cell for _, cell in sorted(rows, key=lambda r: r[0])]
+
+
+def _rrd(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [str(RERUN), "rrd", *args], capture_output=True, text=True, timeout=60, check=False
+    )
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory: pytest.TempPathFactory) -> tuple[RecordingSummary, dict[str, Any]]:
+    import rerun as rr
+
+    rr.set_strict_mode(True)
+    summary = write_recording(
+        tmp_path_factory.mktemp("rec") / "shift.rrd",
+        **build_tables().kwargs(),
+        lineage=LINEAGE,
+        max_path_points_per_part=10,
+    )
+    return summary, _batches(summary.path)
+
+
+def test_file_verifies_and_has_blueprint(written: tuple[RecordingSummary, Any]) -> None:
+    summary, _ = written
+    done = _rrd("verify", str(summary.path))
+    assert done.returncode == 0, done.stderr
+    reader = RrdReader(summary.path)
+    (rec,) = reader.recordings()
+    assert rec.application_id == "posetrail"
+    assert rec.recording_id == summary.recording_id
+    assert len(reader.blueprints()) == 1
+    reader.store()  # needs the footer/manifest: the file was closed properly
+    assert summary.size_bytes == summary.path.stat().st_size
+
+
+def test_entity_tree_and_row_counts_match_file(written: tuple[RecordingSummary, Any]) -> None:
+    summary, batches = written
+    expected = {
+        "/world",
+        "/world/robot/tcp",
+        fixture_entity_path("F1"),
+        fixture_entity_path("F/2 [a]"),
+        "/status",
+        "/notes/replay",
+        "/notes/lineage",
+        "/metrics/fit/rms_mm",
+        "/metrics/path/max_mm",
+        "/metrics/angles/A_deg",
+        "/metrics/offset/pz_mm",
+        "/metrics/deviation/executed_mm",
+    }
+    for part in (P1, NASTY):
+        expected |= {
+            part,
+            f"{part}/nominal",
+            f"{part}/actual",
+            f"{part}/nominal/features/nominal",
+            f"{part}/nominal/features/measured",
+            f"{part}/nominal/features/outliers",
+            f"{part}/nominal/features/residuals",
+            f"{part}/paths/nominal",
+            f"{part}/paths/corrected",
+            f"{part}/paths/executed",
+        }
+    assert expected <= set(summary.entity_paths)
+    # Degenerate part: placed (T_W_O is known) but no actual frame, fit or planned path.
+    assert f"{P3}/nominal/features/measured" in summary.entity_paths
+    for missing in ("actual", "nominal/features/residuals", "paths/corrected"):
+        assert f"{P3}/{missing}" not in summary.entity_paths
+    for entity, n in summary.rows.items():
+        assert sum(b.num_rows for b in batches[entity]) == n, entity
+    assert summary.parts == 3
+    assert summary.unmatched_rows == {"features": 1, "programs": 0, "path": 0}
+
+
+def test_untrusted_ids_are_escaped(written: tuple[RecordingSummary, Any]) -> None:
+    _, batches = written
+    assert NASTY == "/world/parts/..\\/..\\/etc\\/x\\ y"
+    assert fixture_entity_path("F/2 [a]") == "/world/fixtures/F\\/2\\ \\[a\\]/nominal"
+    # rerun parsed the id as one segment: the file shows exactly the escaped path ...
+    assert f"{NASTY}/actual" in batches
+    # ... and no path climbs out of /world/parts or splits the id into segments.
+    segments = {tuple(re.split(r"(?<!\\)/", e)[1:]) for e in batches}
+    parts = {seg[2] for seg in segments if seg[:2] == ("world", "parts") and len(seg) > 2}
+    assert parts == {"P-1", "P-3", "..\\/..\\/etc\\/x\\ y"}
+    assert not any(".." in seg or "etc" in seg for seg in segments)
+    assert part_entity_path("") != part_entity_path("x")
+    assert part_entity_path("a/b") != part_entity_path("a") + "/b"
+
+
+def test_actual_frame_is_T_W_O_times_T_O_M(written: tuple[RecordingSummary, Any]) -> None:
+    _, batches = written
+    # T_W_O: 90° about z, (1000, 0, 500); T_O_M: identity rotation, t = (1, 2, 0).
+    (t_w_m,) = _column(batches[f"{P1}/actual"], "Transform3D:translation")
+    np.testing.assert_allclose(t_w_m[0], [998.0, 1.0, 500.0], atol=1e-3)
+    (q_xyzw,) = _column(batches[f"{P1}/actual"], "Transform3D:quaternion")
+    c = math.cos(math.pi / 4)
+    np.testing.assert_allclose(q_xyzw[0], [0.0, 0.0, c, c], atol=1e-6)  # xyzw in rerun
+    (t_w_o,) = _column(batches[f"{P1}/nominal"], "Transform3D:translation")
+    np.testing.assert_allclose(t_w_o[0], [1000.0, 0.0, 500.0])
+    # The fixture frame carries each of its parts' T_W_O (P-1, then P-3 on `part` only).
+    assert len(_column(batches[fixture_entity_path("F1")], "Transform3D:translation")) == 2
+
+
+def test_features_outliers_and_residual_arrows(written: tuple[RecordingSummary, Any]) -> None:
+    _, batches = written
+    base = f"{P1}/nominal/features"
+    (labels,) = _column(batches[f"{base}/measured"], "Points3D:labels")
+    assert labels == ["hole 0", "hole 1", "hole 2"]
+    (outliers,) = _column(batches[f"{base}/outliers"], "Points3D:labels")
+    assert outliers == ["hole 3 (outlier)"]
+    (nominal,) = _column(batches[f"{base}/nominal"], "Points3D:positions")
+    np.testing.assert_allclose(nominal, [[0, 0, 0], [100, 0, 0], [100, 50, 0], [0, 50, 0]])
+    (vectors,) = _column(batches[f"{base}/residuals"], "Arrows3D:vectors")
+    np.testing.assert_allclose(vectors[0], [0.01 * 100, 0, 0], rtol=1e-5)  # ×100 by default
+    (arrow_labels,) = _column(batches[f"{base}/residuals"], "Arrows3D:labels")
+    assert arrow_labels[0] == "hole 0 0.010 mm (×100)"
+    colours = _column(batches[f"{base}/residuals"], "Arrows3D:colors")[0]
+    assert colours[3] != colours[0]  # the outlier's arrow stands out
+
+
+def test_paths_sorted_and_decimated(written: tuple[RecordingSummary, Any]) -> None:
+    summary, batches = written
+    (corrected,) = _column(batches[f"{P1}/paths/corrected"], "LineStrips3D:strips")
+    np.testing.assert_allclose(np.asarray(corrected[0])[:, 0], [1000.5, 1010.5, 1020.5])
+    (nominal,) = _column(batches[f"{P1}/paths/nominal"], "LineStrips3D:strips")
+    np.testing.assert_allclose(np.asarray(nominal[0])[:, 0], [1000, 1010, 1020])
+    (executed,) = _column(batches[f"{P1}/paths/executed"], "LineStrips3D:strips")
+    strip = np.asarray(executed[0])
+    assert strip.shape == (10, 3)
+    np.testing.assert_allclose(strip[[0, -1], 0], [1000.0, 1020.0], rtol=1e-6)  # ends kept
+    assert summary.path_decimated
+    assert summary.path_samples_total == 110
+    assert summary.path_samples_written == 30  # 10 per part
+    tcp = [b for b in batches["/world/robot/tcp"] if "time" in b.schema.names]
+    assert sum(b.num_rows for b in tcp) == 30
+    # Deviation only where the corrected path exists (P-3 has nulls).
+    assert sum(b.num_rows for b in batches["/metrics/deviation/executed_mm"]) == 20 + 1
+    ((note,),) = _column(batches["/notes/replay"], "TextDocument:text")
+    assert "decimated for display" in note and "30 of 110" in note
+
+
+def test_series_status_and_timelines(written: tuple[RecordingSummary, Any]) -> None:
+    _, batches = written
+    rms = [b for b in batches["/metrics/fit/rms_mm"] if "part" in b.schema.names]
+    assert sum(b.num_rows for b in rms) == 2  # the degenerate part has no fit: skipped
+    (b,) = rms
+    assert b.column("part").to_pylist() == [0, 1]
+    assert b.schema.field("time").type == pa.timestamp("ns")
+    assert b.column("time").cast(pa.int64()).to_pylist() == [
+        part_row("x", 0)["start_ns"],
+        part_row("x", 1)["start_ns"],
+    ]
+    np.testing.assert_allclose(
+        [v for (v,) in b.column("Scalars:scalars").to_pylist()], [0.02, 0.03]
+    )
+    status = batches["/status"]
+    text = [t for (t,) in _column(status, "TextLog:text")]
+    level = [lv for (lv,) in _column(status, "TextLog:level")]
+    assert text[1] == f"{NASTY_ID}: out_of_tolerance [lsq6] — fit_max_mm 0.8 > 0.5"
+    assert level == ["INFO", "WARN", "WARN"]
+    # P-3 has no start time: its status row is on `part` only, not at time 0.
+    no_time = [b for b in status if "time" not in b.schema.names]
+    assert [b.column("part").to_pylist() for b in no_time] == [[2]]
+    # The previous part is cleared when the next one starts.
+    assert _column(batches[P1], "Clear:is_recursive") == [[True]]
+
+
+def test_lineage_property_and_document(written: tuple[RecordingSummary, Any]) -> None:
+    _, batches = written
+    (prop,) = batches["/__properties/lineage"]
+    assert prop.column("config_hash").to_pylist() == [["cfg0"]]
+    ((doc,),) = _column(batches["/notes/lineage"], "TextDocument:text")
+    assert "| source_file | shift.mcap |" in doc
+
+
+def test_rewrite_is_atomic_and_reproducible(tmp_path: Path, tables: Tables) -> None:
+    first = _write(tmp_path, tables)
+    copy = tmp_path / "first.rrd"
+    copy.write_bytes(first.path.read_bytes())
+    second = _write(tmp_path, tables)  # replaces the existing file
+    assert second.recording_id == first.recording_id  # derived from the lineage
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["first.rrd", "shift.rrd"]  # no temp
+    done = _rrd("compare", str(copy), str(second.path))
+    assert done.returncode == 0, done.stderr
+    assert not second.path_decimated
+    one = tables.kwargs() | {"parts": tables.parts.slice(0, 1)}  # a per-part recording
+    assert write_recording(tmp_path / "one.rrd", **one, lineage=LINEAGE).recording_id != (
+        first.recording_id
+    )
+    assert second.path_samples_written == second.path_samples_total == 110
+
+
+def test_empty_tables(tmp_path: Path) -> None:
+    empty = Tables(
+        *(s.empty_table() for s in (schema.PARTS, schema.FEATURES, schema.PROGRAMS, schema.PATH))
+    )
+    summary = write_recording(tmp_path / "empty.rrd", **empty.kwargs(), lineage={})
+    assert summary.parts == 0
+    assert _rrd("verify", str(summary.path)).returncode == 0
+
+
+def test_nan_geometry_is_skipped(tmp_path: Path) -> None:
+    bad = part_row("bad", 0, T_W_O_qw=0.0, T_W_O_qz=0.0, qw=math.nan)
+    t = build_tables()
+    parts = pa.concat_tables(
+        [t.parts, pa.Table.from_pylist([bad | {"part_seq": 9}], schema=schema.PARTS)]
+    )
+    summary = write_recording(
+        tmp_path / "nan.rrd", **(t.kwargs() | {"parts": parts}), lineage=LINEAGE
+    )
+    bad_entities = [e for e in summary.entity_paths if e.startswith(part_entity_path("bad"))]
+    assert bad_entities == [part_entity_path("bad")]  # info only: nothing can be placed
+    assert _rrd("verify", str(summary.path)).returncode == 0
+
+
+def test_input_errors(tmp_path: Path, tables: Tables) -> None:
+    with pytest.raises(MissingColumnsError, match=r"parts table lacks column.*fit_rms_mm"):
+        write_recording(
+            tmp_path / "x.rrd",
+            **(tables.kwargs() | {"parts": tables.parts.drop_columns(["fit_rms_mm"])}),
+            lineage={},
+        )
+    dup = pa.concat_tables([tables.parts, tables.parts.slice(0, 1)])
+    with pytest.raises(ReplayError, match="part_id not unique"):
+        write_recording(tmp_path / "x.rrd", **(tables.kwargs() | {"parts": dup}), lineage={})
+    with pytest.raises(ReplayError, match="max_path_points_per_part must be >= 2"):
+        _write(tmp_path, tables, max_path_points_per_part=1)
+    with pytest.raises(ReplayError, match="output directory does not exist"):
+        write_recording(tmp_path / "no" / "x.rrd", **tables.kwargs(), lineage={})
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
