@@ -787,6 +787,7 @@ def correct_log(
     f_sel = feats.take(pa.array(f_rows, type=pa.int64()))
     features_cols: dict[str, pa.Array] = {
         "part_id": _take(part_id, f_part),
+        "part_seq": _i64_col(f_part),
         "feature_id": _string(f_sel.column("feature_id")),
         "log_time_ns": _i64_col(f_time[f_rows]),
         "nominal_x_mm": _f64_col(nominal[:, 0]),
@@ -807,6 +808,7 @@ def correct_log(
     wp_sel = prog.take(pa.array(wp_rows, type=pa.int64()))
     programs_cols: dict[str, pa.Array] = {
         "part_id": _take(part_id, wp_part),
+        "part_seq": _i64_col(wp_part),
         "program_id": _take(program_id, wp_part),
         "index": pa.array(pr_index[wp_rows].astype(np.uint32), type=pa.uint32()),
         "x_mm": _f64_col(p_w[:, 0]),
@@ -827,6 +829,7 @@ def correct_log(
 
     path_cols: dict[str, pa.Array] = {
         "part_id": _take(part_id, s_part),
+        "part_seq": _i64_col(s_part),
         "log_time_ns": _i64_col(tcp_time[s_rows]),
         "x_mm": _f64_col(s_xyz[:, 0]),
         "y_mm": _f64_col(s_xyz[:, 1]),

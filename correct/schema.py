@@ -105,6 +105,7 @@ PARTS = pa.schema(
 FEATURES = pa.schema(
     [
         _s("part_id"),
+        pa.field("part_seq", pa.int64(), nullable=False),  # joins to parts.part_seq
         _s("feature_id"),
         pa.field("log_time_ns", pa.int64(), nullable=False, metadata={"unit": "ns"}),
         _f("nominal_x_mm", "mm", nullable=False),
@@ -126,6 +127,7 @@ FEATURES = pa.schema(
 PROGRAMS = pa.schema(
     [
         _s("part_id"),
+        pa.field("part_seq", pa.int64(), nullable=False),  # joins to parts.part_seq
         _s("program_id"),
         pa.field("index", pa.uint32(), nullable=False),
         _f("x_mm", "mm", nullable=False),  # corrected waypoint in {W}
@@ -150,6 +152,7 @@ PROGRAMS = pa.schema(
 PATH = pa.schema(
     [
         _s("part_id"),
+        pa.field("part_seq", pa.int64(), nullable=False),  # joins to parts.part_seq
         pa.field("log_time_ns", pa.int64(), nullable=False, metadata={"unit": "ns"}),
         _f("x_mm", "mm", nullable=False),
         _f("y_mm", "mm", nullable=False),
