@@ -8,6 +8,7 @@ killed mid-write) keeps everything before the cut and says where reading stopped
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import os
 from collections import Counter
@@ -26,6 +27,7 @@ from . import wellknown as wk
 from .decode import decode_channel, supported
 from .errors import UnreadableLogError
 from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
+from .validate import check_features
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -123,7 +125,9 @@ class _ChannelBuf:
 
 
 @dataclass
-class _Scan:
+class RawLog:
+    """Every record ingest found in a file, before any decoding."""
+
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, _ChannelBuf] = field(default_factory=dict)
     # Messages whose channel was never defined, and messages in chunks that failed.
@@ -142,8 +146,11 @@ def _records(reader: StreamReader) -> Iterator[tuple[Any, int]]:
         yield record, stream.count
 
 
-def _scan(path: Path, size: int) -> _Scan:
-    scan = _Scan()
+def scan(path: str | os.PathLike[str]) -> RawLog:
+    """Walk a file's records; keep every message, count what could not be read."""
+    path = Path(path)
+    size = path.stat().st_size
+    raw = RawLog()
     pending_lost: str | None = None  # reason, while MessageIndex records of a bad chunk follow
     with path.open("rb") as fh:
         if fh.read(len(_MAGIC)) != _MAGIC:
@@ -159,10 +166,10 @@ def _scan(path: Path, size: int) -> _Scan:
                 break
             except Exception as exc:  # cut off or garbage: keep what came before
                 at_end = size - position < 64 * 1024 or isinstance(exc, EOFError)
-                scan.truncated = scan.truncated or at_end or "EndOfFile" in type(exc).__name__
-                scan.damaged = scan.damaged or not scan.truncated
-                scan.stopped_at_byte = position
-                scan.problems.append(
+                raw.truncated = raw.truncated or at_end or "EndOfFile" in type(exc).__name__
+                raw.damaged = raw.damaged or not raw.truncated
+                raw.stopped_at_byte = position
+                raw.problems.append(
                     f"reading stopped at byte {position} of {size}: {type(exc).__name__} {exc}"
                 )
                 break
@@ -170,43 +177,43 @@ def _scan(path: Path, size: int) -> _Scan:
             if isinstance(record, MessageIndex):
                 if pending_lost is not None:
                     n = len(record.records)
-                    scan.lost_in_chunks[(record.channel_id, pending_lost)] += n
+                    raw.lost_in_chunks[(record.channel_id, pending_lost)] += n
                 continue
             pending_lost = None
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)
                 except (McapError, Exception) as exc:
-                    scan.damaged = True
+                    raw.damaged = True
                     reason = f"damaged chunk at byte ~{position}: {type(exc).__name__}"
-                    scan.problems.append(reason)
+                    raw.problems.append(reason)
                     pending_lost = reason
                     continue
                 for r in inner:
-                    _take(scan, r)
+                    _take(raw, r)
                 continue
             if isinstance(record, Footer):
-                scan.saw_footer = True
+                raw.saw_footer = True
             if isinstance(record, DataEnd):
                 continue
-            _take(scan, record)
-    if not scan.saw_footer and not scan.truncated:
-        scan.truncated = True
-        scan.stopped_at_byte = position
-        scan.problems.append(f"no footer: file ends at byte {position}")
-    return scan
+            _take(raw, record)
+    if not raw.saw_footer and not raw.truncated:
+        raw.truncated = True
+        raw.stopped_at_byte = position
+        raw.problems.append(f"no footer: file ends at byte {position}")
+    return raw
 
 
-def _take(scan: _Scan, record: Any) -> None:
+def _take(raw: RawLog, record: Any) -> None:
     if isinstance(record, Schema):
-        scan.schemas.setdefault(record.id, record)
+        raw.schemas.setdefault(record.id, record)
     elif isinstance(record, Channel):
-        if record.id not in scan.channels:
-            scan.channels[record.id] = _ChannelBuf(record)
+        if record.id not in raw.channels:
+            raw.channels[record.id] = _ChannelBuf(record)
     elif isinstance(record, Message):
-        buf = scan.channels.get(record.channel_id)
+        buf = raw.channels.get(record.channel_id)
         if buf is None:
-            scan.orphans[record.channel_id] += 1
+            raw.orphans[record.channel_id] += 1
         else:
             buf.log_times.append(record.log_time)
             buf.payloads.append(record.data)
@@ -222,18 +229,18 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
     size = p.stat().st_size
     if size < len(_MAGIC):
         raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
-    scan = _scan(p, size)
+    raw = scan(p)
     digest = sha256_of(p)
 
     parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
     topics: list[TopicStats] = []
-    for buf in scan.channels.values():
+    for buf in raw.channels.values():
         ch = buf.channel
-        schema = scan.schemas.get(ch.schema_id)
+        schema = raw.schemas.get(ch.schema_id)
         schema_name = schema.name if schema else ""
         role = wk.role_of(schema.encoding, schema.name) if schema else None
         n = len(buf.payloads)
-        chunk_lost = {why: k for (cid, why), k in scan.lost_in_chunks.items() if cid == ch.id and k}
+        chunk_lost = {why: k for (cid, why), k in raw.lost_in_chunks.items() if cid == ch.id and k}
         reasons: Counter[str] = Counter(chunk_lost)
         decoded = ignored = lost = 0
         if role is None:
@@ -273,12 +280,12 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
             )
         )
     # Chunk losses on channels that were never defined anywhere readable.
-    known = set(scan.channels)
-    for (cid, why), k in scan.lost_in_chunks.items():
+    known = set(raw.channels)
+    for (cid, why), k in raw.lost_in_chunks.items():
         if cid not in known:
-            scan.orphans[cid] += 0
+            raw.orphans[cid] += 0
             topics.append(TopicStats(f"<channel {cid}>", "", "", None, k, 0, 0, k, ((why, k),)))
-    for cid, k in scan.orphans.items():
+    for cid, k in raw.orphans.items():
         if k:
             topics.append(
                 TopicStats(
@@ -286,6 +293,9 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
                 )
             )
     tables = {role: _concat_sorted(role, chunks) for role, chunks in parts.items()}
+    tables[Role.FEATURE], semantic_lost = check_features(tables)
+    if semantic_lost:
+        topics = [_move_to_lost(t, semantic_lost) for t in topics]
     report = FileReport(
         source_file=str(p),
         source_sha256=digest,
@@ -293,12 +303,12 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
         messages_decoded=sum(t.messages_decoded for t in topics),
         messages_ignored=sum(t.messages_ignored for t in topics),
         messages_lost=sum(t.messages_lost for t in topics),
-        truncated=scan.truncated,
-        damaged=scan.damaged,
-        stopped_at_byte=scan.stopped_at_byte,
+        truncated=raw.truncated,
+        damaged=raw.damaged,
+        stopped_at_byte=raw.stopped_at_byte,
         reader="stream",
         topics=tuple(topics),
-        problems=tuple(scan.problems),
+        problems=tuple(raw.problems),
     )
     return IngestResult(tables, report)
 
@@ -310,3 +320,21 @@ def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
     table = pa.concat_tables(chunks) if len(chunks) > 1 else chunks[0]
     order = np.argsort(table.column("log_time_ns").to_numpy(), kind="stable")
     return table.take(pa.array(order))
+
+
+def _move_to_lost(t: TopicStats, lost: Counter[tuple[str, str]]) -> TopicStats:
+    """Move rows that failed a cross-message check from decoded to lost, with reasons."""
+    if t.role is not Role.FEATURE:
+        return t
+    mine = {why: k for (topic, why), k in lost.items() if topic == t.topic}
+    if not mine:
+        return t
+    n = sum(mine.values())
+    reasons = Counter(dict(t.reasons))
+    reasons.update(mine)
+    return dataclasses.replace(
+        t,
+        messages_decoded=t.messages_decoded - n,
+        messages_lost=t.messages_lost + n,
+        reasons=tuple(sorted(reasons.items(), key=lambda kv: -kv[1])),
+    )

@@ -32,10 +32,34 @@ def _feature(part: str, x: float | str, *, drop: str | None = None) -> bytes:
     return json.dumps(msg).encode()
 
 
-def _json_log(path: Path, payloads: list[bytes], *, extra_unknown: int = 0) -> Path:
+def _start(part: str, t: int) -> bytes:
+    msg = {
+        "timestamp": {"sec": t // 10**9, "nsec": t % 10**9},
+        "part_id": part,
+        "job_id": "J",
+        "program_id": "P",
+        "fixture_id": "FX",
+        "event": "start",
+    }
+    return json.dumps(msg).encode()
+
+
+def _json_log(
+    path: Path,
+    payloads: list[bytes],
+    *,
+    extra_unknown: int = 0,
+    started: tuple[str, ...] = ("SN-1", "SN-2"),
+) -> Path:
     with path.open("wb") as fh:
         w = Writer(fh)
         w.start()
+        eid = w.register_schema(
+            "posetrail.PartEvent", "jsonschema", wk.json_schema_bytes("posetrail.PartEvent")
+        )
+        ech = w.register_channel("/events", "json", eid)
+        for part in started:
+            w.add_message(ech, log_time=T0 - 10, data=_start(part, T0 - 10), publish_time=T0)
         sid = w.register_schema(
             "posetrail.FeatureMeasurement",
             "jsonschema",
@@ -65,8 +89,8 @@ def test_bad_messages_are_counted_with_reasons(tmp_path: Path) -> None:
     payloads.append(_feature("SN-2", float("nan")))
     result = read_log(_json_log(tmp_path / "bad.mcap", payloads, extra_unknown=3))
     r = result.report
-    assert r.messages_read == 10
-    assert (r.messages_decoded, r.messages_ignored, r.messages_lost) == (1, 3, 6)
+    assert r.messages_read == 12
+    assert (r.messages_decoded, r.messages_ignored, r.messages_lost) == (3, 3, 6)
     assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
     probe = next(t for t in r.topics if t.topic == "/probe")
     reasons = dict(probe.reasons)
@@ -124,3 +148,23 @@ def test_not_mcap_is_an_unreadable_log(tmp_path: Path) -> None:
         read_log(p)
     with pytest.raises(UnreadableLogError, match="no such file"):
         read_log(tmp_path / "missing.mcap")
+
+
+def test_orphan_and_duplicate_features_are_lost_with_reasons(tmp_path: Path) -> None:
+    payloads = [
+        _feature("SN-1", 1.0),
+        _feature("SN-1", 1.1),  # the same feature again: the later one wins
+        _feature("SN-9", 1.0),  # no part SN-9 ever started
+    ]
+    result = read_log(_json_log(tmp_path / "dup.mcap", payloads, started=("SN-1",)))
+    probe = next(t for t in result.report.topics if t.topic == "/probe")
+    assert (probe.messages_read, probe.messages_decoded, probe.messages_lost) == (3, 1, 2)
+    reasons = dict(probe.reasons)
+    assert reasons == {
+        "feature measured for a part that never started": 1,
+        "duplicate feature measurement in one part (superseded by a later one)": 1,
+    }
+    feats = result.tables[Role.FEATURE]
+    assert feats.column("measured_x_mm").to_pylist() == [1.1]
+    r = result.report
+    assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
