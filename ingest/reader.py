@@ -225,7 +225,7 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
     if not p.exists():
         raise UnreadableLogError(str(p), "no such file")
     if p.is_dir():
-        raise UnreadableLogError(str(p), "is a directory, not an MCAP file")
+        return _read_bag_dir(p)
     size = p.stat().st_size
     if size < len(_MAGIC):
         raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
@@ -338,3 +338,50 @@ def _move_to_lost(t: TopicStats, lost: Counter[tuple[str, str]]) -> TopicStats:
         messages_lost=t.messages_lost + n,
         reasons=tuple(sorted(reasons.items(), key=lambda kv: -kv[1])),
     )
+
+
+def bag_files(directory: Path) -> list[Path]:
+    """The MCAP files of a rosbag2 directory (``metadata.yaml`` beside them), in order."""
+    if not (directory / "metadata.yaml").is_file():
+        raise UnreadableLogError(
+            str(directory), "is a directory without metadata.yaml, not a ROS 2 bag"
+        )
+    files = sorted(directory.glob("*.mcap"))
+    if not files:
+        kinds = sorted({f.suffix for f in directory.iterdir() if f.is_file()} - {".yaml"})
+        hint = (
+            " (a sqlite3 bag: convert it to MCAP with `ros2 bag convert`)"
+            if ".db3" in kinds
+            else ""
+        )
+        raise UnreadableLogError(str(directory), f"ROS 2 bag holds no .mcap file{hint}")
+    return files
+
+
+def _read_bag_dir(directory: Path) -> IngestResult:
+    """A rosbag2 directory: its MCAP files read in order and accounted as one log."""
+    results = [read_log(f) for f in bag_files(directory)]
+    if len(results) == 1:
+        only = results[0]
+        return IngestResult(
+            only.tables, dataclasses.replace(only.report, source_file=str(directory))
+        )
+    tables = {role: _concat_sorted(role, [r.tables[role] for r in results]) for role in Role}
+    digest = hashlib.sha256("".join(r.report.source_sha256 for r in results).encode()).hexdigest()
+    reports = [r.report for r in results]
+    stopped = [r.stopped_at_byte for r in reports if r.stopped_at_byte is not None]
+    report = FileReport(
+        source_file=str(directory),
+        source_sha256=digest,
+        messages_read=sum(r.messages_read for r in reports),
+        messages_decoded=sum(r.messages_decoded for r in reports),
+        messages_ignored=sum(r.messages_ignored for r in reports),
+        messages_lost=sum(r.messages_lost for r in reports),
+        truncated=any(r.truncated for r in reports),
+        damaged=any(r.damaged for r in reports),
+        stopped_at_byte=stopped[0] if stopped else None,
+        reader="rosbag2",
+        topics=tuple(t for r in reports for t in r.topics),
+        problems=tuple(f"{Path(r.source_file).name}: {p}" for r in reports for p in r.problems),
+    )
+    return IngestResult(tables, report)
