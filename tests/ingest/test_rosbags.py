@@ -76,7 +76,7 @@ def test_bag_directory_and_its_mcap_file(tmp_path: Path) -> None:
 
 
 def test_directory_without_bag_metadata(tmp_path: Path) -> None:
-    with pytest.raises(UnreadableLogError, match="without metadata.yaml"):
+    with pytest.raises(UnreadableLogError, match=r"without metadata\.yaml"):
         read_log(tmp_path)
     (tmp_path / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
     (tmp_path / "x.db3").write_bytes(b"")
