@@ -23,6 +23,7 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
+from .fastscan import gather_rows
 from .schema import SCHEMAS, Role
 
 _NS = 1_000_000_000
@@ -302,94 +303,98 @@ def supported(message_encoding: str) -> bool:
 
 # --------------------------------------------------------------------------- columnar CDR
 _POSE_FLOATS = 7
+Piece = tuple[
+    npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
+]
 
 
 def _cdr_pose_stamped_columnar(
-    payloads: Sequence[bytes],
-) -> tuple[npt.NDArray[np.int64], list[str], npt.NDArray[np.float64]] | None:
-    """Decode little-endian CDR PoseStamped payloads as arrays, or None if irregular.
+    buf: npt.NDArray[np.uint8], starts: npt.NDArray[np.int64], lengths: npt.NDArray[np.int64]
+) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64]] | None:
+    """Decode little-endian CDR PoseStamped payloads in place, or None if irregular.
 
     Layout after the 4-byte encapsulation header: int32 sec, uint32 nanosec, uint32 frame
     length L (NUL included), L bytes, padding to 8 (relative to the body), 7 float64.
     """
-    n = len(payloads)
-    lengths = np.fromiter((len(p) for p in payloads), dtype=np.int64, count=n)
+    n = starts.size
     if n == 0 or lengths.min() < 20:
         return None
-    buf = np.frombuffer(b"".join(payloads), dtype=np.uint8)
-    starts = np.zeros(n, dtype=np.int64)
-    np.cumsum(lengths[:-1], out=starts[1:])
     # Encapsulation kind CDR_LE is 0x0001 (bytes 00 01).
     if not (np.all(buf[starts] == 0) and np.all(buf[starts + 1] == 1)):
         return None
-    head = buf[starts[:, None] + np.arange(4, 16)].copy().view("<u4").reshape(n, 3)
+    head = gather_rows(buf, starts + 4, 12).view("<u4").reshape(n, 3)
     sec = head[:, 0].view(np.int32).astype(np.int64)
     nanosec = head[:, 1].astype(np.int64)
     frame_len = head[:, 2].astype(np.int64)
-    body_floats = 12 + frame_len
-    float_off = 4 + ((body_floats + 7) // 8) * 8
+    flen = int(frame_len[0])
+    if flen == 0 or not np.all(frame_len == flen):
+        return None
+    float_off = 4 + ((12 + flen + 7) // 8) * 8
     if np.any(float_off + 8 * _POSE_FLOATS > lengths):
         return None
-    values = (
-        buf[(starts + float_off)[:, None] + np.arange(8 * _POSE_FLOATS)]
-        .copy()
-        .view("<f8")
-        .reshape(n, _POSE_FLOATS)
-    )
-    # Frame ids: decode once per distinct length/content (usually one distinct value).
-    frames: list[str] = []
-    uniq_len = np.unique(frame_len)
-    if uniq_len.size == 1:
-        flen = int(uniq_len[0])
-        if flen == 0:
-            return None
-        raw = buf[(starts + 16)[:, None] + np.arange(flen - 1)] if flen > 1 else None
-        if raw is None:
-            frames = [""] * n
+    values = gather_rows(buf, starts + float_off, 8 * _POSE_FLOATS).view("<f8")
+    # Frame ids: one distinct value in practice; decode each distinct byte string once.
+    if flen > 1:
+        raw = gather_rows(buf, starts + 16, flen - 1)
+        first = raw[0]
+        if np.all(raw == first):
+            name = bytes(first).decode("utf-8", "replace")
+            frames = pa.DictionaryArray.from_arrays(
+                pa.array(np.zeros(n, dtype=np.int32)), pa.array([name])
+            ).cast(pa.string())
         else:
             uniq, inverse = np.unique(raw, axis=0, return_inverse=True)
-            names = [bytes(u).decode("utf-8", "replace") for u in uniq]
-            frames = [names[i] for i in inverse.ravel()]
+            names = pa.array([bytes(u).decode("utf-8", "replace") for u in uniq])
+            frames = pa.DictionaryArray.from_arrays(
+                pa.array(inverse.ravel().astype(np.int32)), names
+            ).cast(pa.string())
     else:
-        return None
-    stamp = sec * _NS + nanosec
-    return stamp, frames, values
+        frames = pa.array([""] * n, pa.string())
+    return sec * _NS + nanosec, frames, values
 
 
-def _tcp_columnar(
-    payloads: Sequence[bytes], log_times: npt.NDArray[np.int64], topic: str
-) -> Decoded | None:
-    got = _cdr_pose_stamped_columnar(payloads)
-    if got is None:
-        return None
-    stamp, frames, v = got
-    pos = v[:, :3] * wk.MM_PER_M
-    qxyzw = v[:, 3:7]
-    norm = np.linalg.norm(qxyzw, axis=1)
-    finite = np.isfinite(pos).all(axis=1) & np.isfinite(norm)
-    unit = finite & (np.abs(norm - 1.0) <= 1e-3)
+def _tcp_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
+    tables = []
     lost: Counter[str] = Counter()
-    if (~finite).any():
-        lost["non-finite coordinates"] = int((~finite).sum())
-    if (finite & ~unit).any():
-        lost["orientation is not a unit quaternion"] = int((finite & ~unit).sum())
-    keep = unit
-    q = qxyzw[keep] / norm[keep, None]
-    cols = {
-        "log_time_ns": log_times[keep],
-        "stamp_ns": stamp[keep],
-        "frame_id": pa.array(frames).filter(pa.array(keep)),
-        "x_mm": pos[keep, 0],
-        "y_mm": pos[keep, 1],
-        "z_mm": pos[keep, 2],
-        "qw": q[:, 3],
-        "qx": q[:, 0],
-        "qy": q[:, 1],
-        "qz": q[:, 2],
-        "topic": pa.array([topic] * int(keep.sum()), pa.string()),
-    }
     schema = SCHEMAS[Role.TCP_POSE]
-    return Decoded(pa.Table.from_pydict(cols, schema=schema), lost)
+    for buf, starts, lengths, log_times in pieces:
+        got = _cdr_pose_stamped_columnar(buf, starts, lengths)
+        if got is None:
+            return None
+        stamp, frames, v = got
+        pos = v[:, :3] * wk.MM_PER_M
+        qxyzw = v[:, 3:7]
+        norm = np.sqrt(np.einsum("ij,ij->i", qxyzw, qxyzw))
+        finite = np.isfinite(pos).all(axis=1) & np.isfinite(norm)
+        unit = finite & (np.abs(norm - 1.0) <= 1e-3)
+        if not finite.all():
+            lost["non-finite coordinates"] += int((~finite).sum())
+        if not (unit | ~finite).all():
+            lost["orientation is not a unit quaternion"] += int((finite & ~unit).sum())
+        keep = unit
+        everything = bool(keep.all())
+        q = qxyzw / norm[:, None] if everything else qxyzw[keep] / norm[keep, None]
+        p = pos if everything else pos[keep]
+        k = int(keep.sum())
+        cols = [
+            pa.array(log_times if everything else log_times[keep]),
+            pa.array(stamp if everything else stamp[keep]),
+            frames if everything else frames.filter(pa.array(keep)),
+            pa.array(p[:, 0]),
+            pa.array(p[:, 1]),
+            pa.array(p[:, 2]),
+            pa.array(q[:, 3]),
+            pa.array(q[:, 0]),
+            pa.array(q[:, 1]),
+            pa.array(q[:, 2]),
+            pa.DictionaryArray.from_arrays(
+                pa.array(np.zeros(k, dtype=np.int32)), pa.array([topic])
+            ).cast(pa.string()),
+        ]
+        tables.append(pa.Table.from_arrays(cols, schema=schema))
+    if not tables:
+        return Decoded(schema.empty_table(), lost)
+    return Decoded(pa.concat_tables(tables), lost)
 
 
 # --------------------------------------------------------------------------- entry point
@@ -399,15 +404,20 @@ def decode_channel(
     schema_name: str,
     schema_data: bytes,
     topic: str,
-    log_times: npt.NDArray[np.int64],
-    payloads: Sequence[bytes],
+    pieces: Sequence[Piece],
 ) -> Decoded:
     """Decode all payloads of one channel into the role's canonical table."""
     schema = SCHEMAS[role]
     if role is Role.TCP_POSE and message_encoding == wk.ENCODING_CDR:
-        fast = _tcp_columnar(payloads, log_times, topic)
+        fast = _tcp_columnar(pieces, topic)
         if fast is not None:
             return fast
+    log_times = np.concatenate([p[3] for p in pieces]) if pieces else np.empty(0, np.int64)
+    payloads = [
+        buf[s : s + n].tobytes()
+        for buf, starts, lengths, _ in pieces
+        for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)
+    ]
     lost: Counter[str] = Counter()
     try:
         parse = _PARSERS[message_encoding](schema_name, schema_data)

@@ -11,18 +11,18 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import os
+import struct
 from collections import Counter
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
-from mcap.exceptions import McapError
-from mcap.records import Channel, Chunk, DataEnd, Footer, Message, MessageIndex, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.records import Channel, Schema
 
+from . import fastscan as fs
 from . import wellknown as wk
 from .decode import decode_channel, supported
 from .errors import UnreadableLogError
@@ -30,6 +30,7 @@ from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
 from .validate import check_features
 
 _MAGIC = b"\x89MCAP0\r\n"
+I64 = npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
@@ -117,11 +118,32 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
+Piece = tuple[
+    npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
+]
+
+
 @dataclass
 class _ChannelBuf:
+    """One channel's messages: per chunk, (buffer, payload starts, lengths, log times)."""
+
     channel: Channel
-    log_times: list[int] = field(default_factory=list)
-    payloads: list[bytes] = field(default_factory=list)
+    pieces: list[Piece] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return sum(p[1].size for p in self.pieces)
+
+    @property
+    def log_times(self) -> list[int]:
+        return [int(t) for p in self.pieces for t in p[3]]
+
+    @property
+    def payloads(self) -> list[bytes]:
+        return [
+            buf[s : s + n].tobytes()
+            for buf, starts, lengths, _ in self.pieces
+            for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)
+        ]
 
 
 @dataclass
@@ -138,85 +160,176 @@ class RawLog:
     damaged: bool = False
     stopped_at_byte: int | None = None
     saw_footer: bool = False
+    pending: dict[int, list[Piece]] = field(default_factory=dict)
+
+    def add_messages(
+        self, buf: npt.NDArray[np.uint8], channel: I64, log_time: I64, start: I64, length: I64
+    ) -> None:
+        if channel.size == 0:
+            return
+        if np.all(channel == channel[0]):
+            self.pending.setdefault(int(channel[0]), []).append((buf, start, length, log_time))
+            return
+        for cid in np.unique(channel).tolist():
+            m = channel == cid
+            self.pending.setdefault(cid, []).append((buf, start[m], length[m], log_time[m]))
+
+    def finish(self) -> None:
+        """Attach messages to channels (defined anywhere in the file) or count orphans."""
+        for cid, pieces in self.pending.items():
+            buf = self.channels.get(cid)
+            if buf is None:
+                self.orphans[cid] += sum(p[1].size for p in pieces)
+            else:
+                buf.pieces.extend(pieces)
+        self.pending.clear()
 
 
-def _records(reader: StreamReader) -> Iterator[tuple[Any, int]]:
-    stream = reader._stream  # position after each record, for stopped_at_byte
-    for record in reader.records:
-        yield record, stream.count
+_KNOWN_OPS = frozenset(range(0x01, 0x10))
+
+
+def _register(raw: RawLog, op: int, data: Any, body: int) -> None:
+    if op == fs.OP_SCHEMA:
+        schema = fs.parse_schema(data, body)
+        raw.schemas.setdefault(schema.id, schema)
+    elif op == fs.OP_CHANNEL:
+        channel = fs.parse_channel(data, body)
+        raw.channels.setdefault(channel.id, _ChannelBuf(channel))
+
+
+def _walk_into(raw: RawLog, data: bytes, records: list[tuple[int, int, int]]) -> None:
+    """Register schemas and channels and collect messages from walked records."""
+    cids: list[int] = []
+    times: list[int] = []
+    starts: list[int] = []
+    lens: list[int] = []
+    for op, body, length in records:
+        if op == fs.OP_MESSAGE:
+            cid, t, start, n = fs.loose_message(data, body, length)
+            cids.append(cid)
+            times.append(t)
+            starts.append(start)
+            lens.append(n)
+        else:
+            _register(raw, op, data, body)
+    if cids:
+        raw.add_messages(
+            np.frombuffer(data, dtype=np.uint8),
+            np.asarray(cids, dtype=np.int64),
+            np.asarray(times, dtype=np.int64),
+            np.asarray(starts, dtype=np.int64),
+            np.asarray(lens, dtype=np.int64),
+        )
+
+
+def _take_chunk(raw: RawLog, data: bytes, index: list[tuple[int, I64, I64]]) -> None:
+    """Messages of one decompressed chunk, located by its indexes where they agree."""
+    if index:
+        offsets = np.sort(np.concatenate([off for _, _, off in index]))
+        hdr = fs.indexed_messages(data, offsets)
+    else:
+        hdr = None
+    if hdr is None:
+        _walk_into(raw, data, fs.walk_records(data, 0, len(data)))
+        return
+    channel, log_time, start, length = hdr
+    ends = start + length
+    # Walk only the gaps between indexed messages: schemas, channels, unindexed records.
+    gap_from = np.r_[0, ends]
+    gap_to = np.r_[offsets, len(data)]
+    has_gap = gap_to > gap_from
+    records: list[tuple[int, int, int]] = []
+    for a, b in zip(gap_from[has_gap].tolist(), gap_to[has_gap].tolist(), strict=True):
+        records.extend(fs.walk_records(data, a, b))
+    _walk_into(raw, data, records)
+    raw.add_messages(np.frombuffer(data, dtype=np.uint8), channel, log_time, start, length)
 
 
 def scan(path: str | os.PathLike[str]) -> RawLog:
     """Walk a file's records; keep every message, count what could not be read."""
     path = Path(path)
-    size = path.stat().st_size
+    try:
+        mm, size = fs.open_map(path)
+    except (OSError, ValueError) as exc:
+        raise UnreadableLogError(str(path), f"cannot be read: {exc}") from exc
+    if mm[: len(_MAGIC)] != _MAGIC:
+        raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
     raw = RawLog()
-    pending_lost: str | None = None  # reason, while MessageIndex records of a bad chunk follow
-    with path.open("rb") as fh:
-        if fh.read(len(_MAGIC)) != _MAGIC:
-            raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
-        fh.seek(0)
-        reader = StreamReader(fh, emit_chunks=True, validate_crcs=False)
-        position = len(_MAGIC)
-        it = _records(reader)
-        while True:
+    pos = len(_MAGIC)
+    chunk: bytes | None = None
+    index: list[tuple[int, I64, I64]] = []
+    lost_reason: str | None = None  # while the MessageIndex records of a bad chunk follow
+
+    def flush() -> None:
+        nonlocal chunk
+        if chunk is not None:
             try:
-                record, position_after = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # cut off or garbage: keep what came before
-                at_end = size - position < 64 * 1024 or isinstance(exc, EOFError)
-                raw.truncated = raw.truncated or at_end or "EndOfFile" in type(exc).__name__
-                raw.damaged = raw.damaged or not raw.truncated
-                raw.stopped_at_byte = position
-                raw.problems.append(
-                    f"reading stopped at byte {position} of {size}: {type(exc).__name__} {exc}"
-                )
-                break
-            position = position_after
-            if isinstance(record, MessageIndex):
-                if pending_lost is not None:
-                    n = len(record.records)
-                    raw.lost_in_chunks[(record.channel_id, pending_lost)] += n
+                _take_chunk(raw, chunk, index)
+            except (ValueError, struct.error, UnicodeDecodeError) as exc:
+                raw.damaged = True
+                raw.problems.append(f"chunk records malformed: {exc}")
+            chunk = None
+        index.clear()
+
+    while True:
+        if pos + 9 > size:
+            raw.truncated = True
+            raw.stopped_at_byte = pos
+            where = "with no footer" if pos == size else f"inside a record header at {pos}"
+            raw.problems.append(f"file ends at byte {size} {where}")
+            break
+        op, length = struct.unpack_from("<BQ", mm, pos)
+        body, end = pos + 9, pos + 9 + length
+        if op not in _KNOWN_OPS and op != 0x80 and end > size:
+            raw.damaged = True
+            raw.stopped_at_byte = pos
+            raw.problems.append(f"garbage record (opcode 0x{op:02x}) at byte {pos}: reading stops")
+            break
+        if end > size:
+            raw.truncated = True
+            raw.stopped_at_byte = pos
+            raw.problems.append(f"record at byte {pos} runs past the end of the file ({size})")
+            break
+        try:
+            if op == fs.OP_MESSAGE_INDEX:
+                cid, times, offs = fs.message_index_entries(mm, body, length)
+                if lost_reason is not None:
+                    raw.lost_in_chunks[(cid, lost_reason)] += offs.size
+                elif chunk is not None:
+                    index.append((cid, times, offs))
+                pos = end
                 continue
-            pending_lost = None
-            if isinstance(record, Chunk):
+            flush()
+            lost_reason = None
+            if op == fs.OP_CHUNK:
                 try:
-                    inner = breakup_chunk(record, validate_crc=True)
-                except (McapError, Exception) as exc:
+                    chunk = fs.decompress_chunk(mm, body, length)
+                except fs.ChunkError as exc:
                     raw.damaged = True
-                    reason = f"damaged chunk at byte ~{position}: {type(exc).__name__}"
-                    raw.problems.append(reason)
-                    pending_lost = reason
-                    continue
-                for r in inner:
-                    _take(raw, r)
-                continue
-            if isinstance(record, Footer):
+                    lost_reason = f"damaged chunk at byte {pos}: {exc}"
+                    raw.problems.append(lost_reason)
+            elif op == fs.OP_MESSAGE:
+                data = mm[body:end]
+                cid, t, start, n = fs.loose_message(data, 0, length)
+                raw.add_messages(
+                    np.frombuffer(data, dtype=np.uint8),
+                    np.asarray([cid], dtype=np.int64),
+                    np.asarray([t], dtype=np.int64),
+                    np.asarray([start], dtype=np.int64),
+                    np.asarray([n], dtype=np.int64),
+                )
+            elif op in (fs.OP_SCHEMA, fs.OP_CHANNEL):
+                _register(raw, op, mm, body)
+            elif op == fs.OP_FOOTER:
                 raw.saw_footer = True
-            if isinstance(record, DataEnd):
-                continue
-            _take(raw, record)
-    if not raw.saw_footer and not raw.truncated:
-        raw.truncated = True
-        raw.stopped_at_byte = position
-        raw.problems.append(f"no footer: file ends at byte {position}")
+                break
+        except (ValueError, struct.error, UnicodeDecodeError) as exc:
+            raw.damaged = True
+            raw.problems.append(f"malformed record (opcode 0x{op:02x}) at byte {pos}: {exc}")
+        pos = end
+    flush()
+    raw.finish()
     return raw
-
-
-def _take(raw: RawLog, record: Any) -> None:
-    if isinstance(record, Schema):
-        raw.schemas.setdefault(record.id, record)
-    elif isinstance(record, Channel):
-        if record.id not in raw.channels:
-            raw.channels[record.id] = _ChannelBuf(record)
-    elif isinstance(record, Message):
-        buf = raw.channels.get(record.channel_id)
-        if buf is None:
-            raw.orphans[record.channel_id] += 1
-        else:
-            buf.log_times.append(record.log_time)
-            buf.payloads.append(record.data)
 
 
 def read_log(path: str | os.PathLike[str]) -> IngestResult:
@@ -239,7 +352,7 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
         schema = raw.schemas.get(ch.schema_id)
         schema_name = schema.name if schema else ""
         role = wk.role_of(schema.encoding, schema.name) if schema else None
-        n = len(buf.payloads)
+        n = len(buf)
         chunk_lost = {why: k for (cid, why), k in raw.lost_in_chunks.items() if cid == ch.id and k}
         reasons: Counter[str] = Counter(chunk_lost)
         decoded = ignored = lost = 0
@@ -258,8 +371,7 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
                 schema.name,
                 schema.data,
                 ch.topic,
-                np.asarray(buf.log_times, dtype=np.int64),
-                buf.payloads,
+                buf.pieces,
             )
             parts[role].append(got.table)
             lost = got.n_lost
