@@ -353,15 +353,77 @@ def _cdr_pose_stamped_columnar(
     return sec * _NS + nanosec, frames, values
 
 
+def _json_tcp_columnar(
+    pieces: Sequence[Piece],
+) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]] | None:
+    """Foxglove PoseInFrame JSON parsed in bulk by Arrow's JSON reader, or None.
+
+    A newline inside a JSON text can only be white space (strings escape it), so the
+    payloads are joined as newline-delimited JSON after turning their newlines into
+    spaces. Any irregularity (missing field, wrong type) sends the channel to the general
+    path, which names the reason per message.
+    """
+    import io
+
+    import pyarrow.json as pj
+
+    payloads = [
+        buf[s : s + n].tobytes()
+        for buf, starts, lengths, _ in pieces
+        for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)
+    ]
+    if not payloads:
+        return None
+    text = b"\n".join(p.replace(b"\n", b" ") for p in payloads)
+    try:
+        table = pj.read_json(io.BytesIO(text))
+        flat = table.flatten().flatten().flatten()
+        names = [
+            "timestamp.sec",
+            "timestamp.nsec",
+            "pose.position.x",
+            "pose.position.y",
+            "pose.position.z",
+            "pose.orientation.x",
+            "pose.orientation.y",
+            "pose.orientation.z",
+            "pose.orientation.w",
+        ]
+        if flat.num_rows != len(payloads) or any(
+            flat.column(c).null_count for c in [*names, "frame_id"]
+        ):
+            return None
+        sec = flat.column("timestamp.sec").to_numpy().astype(np.int64)
+        nsec = flat.column("timestamp.nsec").to_numpy().astype(np.int64)
+        v = np.column_stack([flat.column(c).cast(pa.float64()).to_numpy() for c in names[2:]])
+        frames = flat.column("frame_id").combine_chunks().cast(pa.string())
+    except (pa.ArrowInvalid, pa.ArrowTypeError, KeyError):
+        return None
+    log_times = np.concatenate([p[3] for p in pieces])
+    return sec * _NS + nsec, frames, v, log_times
+
+
 def _tcp_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
-    tables = []
-    lost: Counter[str] = Counter()
-    schema = SCHEMAS[Role.TCP_POSE]
+    batches = []
     for buf, starts, lengths, log_times in pieces:
         got = _cdr_pose_stamped_columnar(buf, starts, lengths)
         if got is None:
             return None
-        stamp, frames, v = got
+        batches.append((got[0], got[1], got[2], log_times))
+    return _tcp_table(batches, topic)
+
+
+def _tcp_table(
+    batches: Sequence[
+        tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]]
+    ],
+    topic: str,
+) -> Decoded:
+    """Canonical TCP rows from (stamp, frame, [x y z qx qy qz qw] in metres, log time)."""
+    tables = []
+    lost: Counter[str] = Counter()
+    schema = SCHEMAS[Role.TCP_POSE]
+    for stamp, frames, v, log_times in batches:
         pos = v[:, :3] * wk.MM_PER_M
         qxyzw = v[:, 3:7]
         norm = np.sqrt(np.einsum("ij,ij->i", qxyzw, qxyzw))
@@ -412,6 +474,10 @@ def decode_channel(
         fast = _tcp_columnar(pieces, topic)
         if fast is not None:
             return fast
+    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_JSON:
+        bulk = _json_tcp_columnar(pieces)
+        if bulk is not None:
+            return _tcp_table([bulk], topic)
     log_times = np.concatenate([p[3] for p in pieces]) if pieces else np.empty(0, np.int64)
     payloads = [
         buf[s : s + n].tobytes()

@@ -1,0 +1,234 @@
+"""Ingest throughput on 1M TCP poses per encoding, against named baselines in one run.
+
+Baselines, on the same files:
+- ros2: ``mcap`` + ``mcap-ros2-support`` ``iter_decoded_messages``;
+- protobuf: ``mcap`` + ``mcap-protobuf-support`` ``iter_decoded_messages``;
+- json: ``mcap`` ``iter_messages`` + ``json.loads`` per message;
+- rerun's Rust converter: ``rerun mcap convert`` (shipped in rerun-sdk), whole command.
+Also the peak RSS of ``posetrail ingest`` on simulated 1-hour and 8-hour shifts (a
+child process each, ``ru_maxrss``) unless ``--no-rss``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.decoder import DecoderFactory as PbFactory
+from mcap_ros2.decoder import DecoderFactory as Ros2Factory
+
+from bench._machine import machine, record
+from ingest import wellknown as wk
+from ingest.reader import read_log
+
+T0 = 1_765_000_000_000_000_000
+
+
+def _poses(n: int) -> tuple[np.ndarray, np.ndarray]:
+    t = T0 + np.arange(n, dtype=np.int64) * 4_000_000
+    v = np.random.default_rng(0).normal(size=(n, 7))
+    v[:, 3:] = [0.0, 1.0, 0.0, 0.0]
+    return t, v
+
+
+def write_ros2(path: Path, n: int) -> None:
+    """PoseStamped CDR payloads built with numpy, written by the mcap core writer."""
+    t, v = _poses(n)
+    body = np.zeros((n, 84), dtype=np.uint8)
+    body[:, 1] = 1  # CDR_LE
+    body[:, 4:8] = (t // 10**9).astype("<i4").view(np.uint8).reshape(n, 4)
+    body[:, 8:12] = (t % 10**9).astype("<u4").view(np.uint8).reshape(n, 4)
+    body[:, 12:16] = np.array([5], "<u4").view(np.uint8)
+    body[:, 16:21] = np.frombuffer(b"base\0", np.uint8)
+    body[:, 28:84] = v.astype("<f8").view(np.uint8).reshape(n, 56)
+    with path.open("wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start()
+        name = "geometry_msgs/msg/PoseStamped"
+        sid = w.register_schema(name, "ros2msg", wk.ROS2_MSGDEFS[name].encode())
+        ch = w.register_channel("/robot/tcp_pose", "cdr", sid)
+        for i in range(n):
+            ti = int(t[i])
+            w.add_message(ch, log_time=ti, data=body[i].tobytes(), publish_time=ti)
+        w.finish()
+
+
+def write_json(path: Path, n: int) -> None:
+    t, v = _poses(n)
+    with path.open("wb") as fh:
+        w = Writer(fh, compression=CompressionType.ZSTD)
+        w.start()
+        name = "foxglove.PoseInFrame"
+        sid = w.register_schema(name, "jsonschema", wk.json_schema_bytes(name))
+        ch = w.register_channel("/robot/tcp_pose", "json", sid)
+        for i in range(n):
+            ti = int(t[i])
+            x, y, z, qx, qy, qz, qw = v[i].tolist()
+            msg = (
+                f'{{"timestamp":{{"sec":{ti // 10**9},"nsec":{ti % 10**9}}},"frame_id":"base",'
+                f'"pose":{{"position":{{"x":{x},"y":{y},"z":{z}}},'
+                f'"orientation":{{"x":{qx},"y":{qy},"z":{qz},"w":{qw}}}}}}}'
+            )
+            w.add_message(ch, log_time=ti, data=msg.encode(), publish_time=ti)
+        w.finish()
+
+
+def write_protobuf(path: Path, n: int) -> None:
+    from mcap_protobuf.writer import Writer as PbWriter
+
+    t, v = _poses(n)
+    cls = wk.protobuf_class("foxglove.PoseInFrame")
+    with path.open("wb") as fh:
+        w = PbWriter(fh, compression=CompressionType.ZSTD)
+        m = cls()
+        m.frame_id = "base"
+        for i in range(n):
+            ti = int(t[i])
+            x, y, z, qx, qy, qz, qw = v[i].tolist()
+            m.timestamp.seconds, m.timestamp.nanos = ti // 10**9, ti % 10**9
+            p, q = m.pose.position, m.pose.orientation
+            p.x, p.y, p.z, q.x, q.y, q.z, q.w = x, y, z, qx, qy, qz, qw
+            w.write_message("/robot/tcp_pose", m, log_time=ti, publish_time=ti)
+        w.finish()
+
+
+def _rate(fn, n: int) -> tuple[float, float]:
+    t = time.perf_counter()
+    fn()
+    s = time.perf_counter() - t
+    return n / s, s
+
+
+def posetrail(path: Path) -> None:
+    r = read_log(path).report
+    assert r.messages_lost == 0, r.topics
+
+
+def decoded(path: Path, factory) -> None:
+    with path.open("rb") as fh:
+        for _ in make_reader(fh, decoder_factories=[factory()]).iter_decoded_messages():
+            pass
+
+
+def json_baseline(path: Path) -> None:
+    with path.open("rb") as fh:
+        for _s, _c, m in make_reader(fh).iter_messages():
+            json.loads(m.data)
+
+
+def rerun_convert(path: Path, out: Path) -> None:
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    subprocess.run(
+        [exe, "mcap", "convert", str(path), "-o", str(out)], check=True, capture_output=True
+    )
+
+
+def peak_rss(hours: float, root: Path) -> tuple[int, float]:
+    """Peak RSS (MiB) of a child that ingests a simulated shift of that many hours."""
+    code = f"""
+import sys, resource
+sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
+from ingest.reader import read_log
+r = read_log({str(root / f"shift-{hours}h.mcap")!r}).report
+print(r.messages_read, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], check=True, capture_output=True, text=True
+    ).stdout.split()
+    return int(out[0]), int(out[1]) / 1024
+
+
+def write_shift(hours: float, root: Path) -> None:
+    from ingest.writer import write_log
+    from posetrail.simulate import SimConfig, simulate_shift
+
+    # ~6 s of robot motion per part plus 8–15 s gaps: ~190 parts per hour.
+    shift = simulate_shift(SimConfig(n_parts=int(190 * hours), seed=1))
+    write_log(shift.tables, root / f"shift-{hours}h.mcap", "ros2")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--messages", type=int, default=1_000_000)
+    ap.add_argument("--no-rss", action="store_true")
+    ap.add_argument("--rss-hours", type=float, nargs=2, default=(1.0, 8.0))
+    args = ap.parse_args()
+    n = args.messages
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        files = {}
+        for enc, writer in (
+            ("ros2", write_ros2),
+            ("json", write_json),
+            ("protobuf", write_protobuf),
+        ):
+            files[enc] = root / f"tcp-{enc}.mcap"
+            writer(files[enc], n)
+        posetrail(files["ros2"])  # warm-up: imports, first-call costs
+        for enc, path in files.items():
+            mine, s_mine = _rate(lambda p=path: posetrail(p), n)
+            if enc == "ros2":
+                base_name = "mcap-ros2-support iter_decoded_messages"
+                base, s_base = _rate(lambda p=path: decoded(p, Ros2Factory), n)
+            elif enc == "protobuf":
+                base_name = "mcap-protobuf-support iter_decoded_messages"
+                base, s_base = _rate(lambda p=path: decoded(p, PbFactory), n)
+            else:
+                base_name = "mcap iter_messages + json.loads"
+                base, s_base = _rate(lambda p=path: json_baseline(p), n)
+            rr, s_rr = _rate(lambda p=path: rerun_convert(p, root / "out.rrd"), n)
+            rows.append(
+                f"| {enc} | {mine / 1e6:.2f}M/s ({s_mine:.2f} s) | {base_name}: "
+                f"{base / 1e6:.3f}M/s ({s_base:.2f} s) | {mine / base:.1f}× | "
+                f"{rr / 1e6:.2f}M/s ({s_rr:.2f} s) | {mine / rr:.2f}× |"
+            )
+            print(rows[-1], flush=True)
+        rss_rows = []
+        if not args.no_rss:
+            for hours in args.rss_hours:
+                write_shift(hours, root)
+                msgs, mib = peak_rss(hours, root)
+                size = (root / f"shift-{hours}h.mcap").stat().st_size / 2**20
+                rss_rows.append(f"| {hours:g} h | {msgs} | {size:.0f} MiB | {mib:.0f} MiB |")
+                print(rss_rows[-1], flush=True)
+    body = [
+        f"Machine: {machine()}.",
+        "",
+        f"{n} TCP poses per file, zstd chunks of 1 MiB, one core (single process); whole",
+        "`read_log` (sha256, scan, decompress, decode, canonical Arrow table) against each",
+        "baseline on the same file in the same run.",
+        "",
+        "| encoding | posetrail | baseline | vs baseline | `rerun mcap convert` | vs rerun |",
+        "|---|---|---|---|---|---|",
+        *rows,
+    ]
+    if rss_rows:
+        body += [
+            "",
+            "Peak RSS of ingesting a simulated shift (TCP 250 Hz, joints 100 Hz, ros2):",
+            "",
+            "| shift | messages | file | peak RSS |",
+            "|---|---|---|---|",
+            *rss_rows,
+        ]
+    record("Ingest throughput (bench/ingest.py)", "\n".join(body))
+    _ = resource
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
