@@ -420,43 +420,46 @@ def _tcp_table(
     topic: str,
 ) -> Decoded:
     """Canonical TCP rows from (stamp, frame, [x y z qx qy qz qw] in metres, log time)."""
-    tables = []
     lost: Counter[str] = Counter()
     schema = SCHEMAS[Role.TCP_POSE]
-    for stamp, frames, v, log_times in batches:
-        pos = v[:, :3] * wk.MM_PER_M
-        qxyzw = v[:, 3:7]
-        norm = np.sqrt(np.einsum("ij,ij->i", qxyzw, qxyzw))
-        finite = np.isfinite(pos).all(axis=1) & np.isfinite(norm)
-        unit = finite & (np.abs(norm - 1.0) <= 1e-3)
-        if not finite.all():
-            lost["non-finite coordinates"] += int((~finite).sum())
-        if not (unit | ~finite).all():
-            lost["orientation is not a unit quaternion"] += int((finite & ~unit).sum())
-        keep = unit
-        everything = bool(keep.all())
-        q = qxyzw / norm[:, None] if everything else qxyzw[keep] / norm[keep, None]
-        p = pos if everything else pos[keep]
-        k = int(keep.sum())
-        cols = [
-            pa.array(log_times if everything else log_times[keep]),
-            pa.array(stamp if everything else stamp[keep]),
-            frames if everything else frames.filter(pa.array(keep)),
-            pa.array(p[:, 0]),
-            pa.array(p[:, 1]),
-            pa.array(p[:, 2]),
-            pa.array(q[:, 3]),
-            pa.array(q[:, 0]),
-            pa.array(q[:, 1]),
-            pa.array(q[:, 2]),
-            pa.DictionaryArray.from_arrays(
-                pa.array(np.zeros(k, dtype=np.int32)), pa.array([topic])
-            ).cast(pa.string()),
-        ]
-        tables.append(pa.Table.from_arrays(cols, schema=schema))
-    if not tables:
+    if not batches:
         return Decoded(schema.empty_table(), lost)
-    return Decoded(pa.concat_tables(tables), lost)
+    stamp = np.concatenate([b[0] for b in batches])
+    frames = pa.concat_arrays([b[1] for b in batches])
+    # Column-major once, so that every output column is a contiguous array.
+    v = np.concatenate([b[2] for b in batches]).T.copy()
+    log_times = np.concatenate([b[3] for b in batches])
+    pos = v[:3] * wk.MM_PER_M
+    q = v[3:7]
+    norm = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    finite = np.isfinite(pos).all(axis=0) & np.isfinite(norm)
+    unit = finite & (np.abs(norm - 1.0) <= 1e-3)
+    if not finite.all():
+        lost["non-finite coordinates"] += int((~finite).sum())
+    if not unit.all():
+        if (finite & ~unit).any():
+            lost["orientation is not a unit quaternion"] += int((finite & ~unit).sum())
+        pos, q, norm = pos[:, unit], q[:, unit], norm[unit]
+        stamp, log_times = stamp[unit], log_times[unit]
+        frames = frames.filter(pa.array(unit))
+    q = q / norm
+    k = stamp.size
+    cols = [
+        pa.array(log_times),
+        pa.array(stamp),
+        frames,
+        pa.array(pos[0]),
+        pa.array(pos[1]),
+        pa.array(pos[2]),
+        pa.array(q[3]),
+        pa.array(q[0]),
+        pa.array(q[1]),
+        pa.array(q[2]),
+        pa.DictionaryArray.from_arrays(
+            pa.array(np.zeros(k, dtype=np.int32)), pa.array([topic])
+        ).cast(pa.string()),
+    ]
+    return Decoded(pa.Table.from_arrays(cols, schema=schema), lost)
 
 
 # --------------------------------------------------------------------------- entry point

@@ -430,7 +430,10 @@ def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
     if not chunks:
         return schema.empty_table()
     table = pa.concat_tables(chunks) if len(chunks) > 1 else chunks[0]
-    order = np.argsort(table.column("log_time_ns").to_numpy(), kind="stable")
+    t = table.column("log_time_ns").to_numpy()
+    if t.size < 2 or bool(np.all(t[1:] >= t[:-1])):
+        return table  # already in log-time order: the usual case, nothing to move
+    order = np.argsort(t, kind="stable")
     return table.take(pa.array(order))
 
 
