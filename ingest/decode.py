@@ -403,6 +403,42 @@ def _json_tcp_columnar(
     return sec * _NS + nsec, frames, v, log_times
 
 
+def _protobuf_tcp_bulk(
+    pieces: Sequence[Piece], schema_name: str, schema_data: bytes
+) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]] | None:
+    """foxglove.PoseInFrame parsed by the upb runtime, fields gathered in one pass.
+
+    Proto3 leaves unset fields at zero: a message without a pose has a zero quaternion and
+    is then counted as lost ("not a unit quaternion"), as the general path would.
+    """
+    try:
+        parse = _protobuf_parser(schema_name, schema_data)
+        probe = parse(b"")
+        probe.timestamp.seconds, probe.pose.position.x, probe.pose.orientation.w  # noqa: B018
+        _ = probe.frame_id
+    except Exception:
+        return None
+    rows: list[tuple[int, int, float, float, float, float, float, float, float]] = []
+    frames: list[str] = []
+    try:
+        for buf, starts, lengths, _ in pieces:
+            mv = memoryview(buf)
+            for s, n in zip(starts.tolist(), lengths.tolist(), strict=True):
+                m = parse(mv[s : s + n])
+                ts, pose = m.timestamp, m.pose
+                p, o = pose.position, pose.orientation
+                rows.append((ts.seconds, ts.nanos, p.x, p.y, p.z, o.x, o.y, o.z, o.w))
+                frames.append(m.frame_id)
+    except Exception:
+        return None  # an undecodable payload: the general path names it per message
+    if not rows:
+        return None
+    ints = np.array([r[:2] for r in rows], dtype=np.int64)
+    v = np.array([r[2:] for r in rows], dtype=np.float64)
+    log_times = np.concatenate([p[3] for p in pieces])
+    return ints[:, 0] * _NS + ints[:, 1], pa.array(frames, pa.string()), v, log_times
+
+
 def _tcp_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
     batches = []
     for buf, starts, lengths, log_times in pieces:
@@ -479,6 +515,10 @@ def decode_channel(
             return fast
     if role is Role.TCP_POSE and message_encoding == wk.ENCODING_JSON:
         bulk = _json_tcp_columnar(pieces)
+        if bulk is not None:
+            return _tcp_table([bulk], topic)
+    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_PROTOBUF:
+        bulk = _protobuf_tcp_bulk(pieces, schema_name, schema_data)
         if bulk is not None:
             return _tcp_table([bulk], topic)
     log_times = np.concatenate([p[3] for p in pieces]) if pieces else np.empty(0, np.int64)
