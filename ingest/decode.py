@@ -422,9 +422,9 @@ def _protobuf_tcp_bulk(
     frames: list[str] = []
     try:
         for buf, starts, lengths, _ in pieces:
-            mv = memoryview(buf)
+            mv = memoryview(buf)  # type: ignore[arg-type]  # ndarray is a buffer
             for s, n in zip(starts.tolist(), lengths.tolist(), strict=True):
-                m = parse(mv[s : s + n])
+                m = parse(mv[s : s + n])  # type: ignore[arg-type]  # upb takes any buffer
                 ts, pose = m.timestamp, m.pose
                 p, o = pose.position, pose.orientation
                 rows.append((ts.seconds, ts.nanos, p.x, p.y, p.z, o.x, o.y, o.z, o.w))
