@@ -8,8 +8,10 @@ the irregular, low-rate messages go through the general path, one object per mes
 
 from __future__ import annotations
 
+import functools
 import json
 import math
+import struct
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -257,6 +259,7 @@ _EXTRACT: dict[Role, Callable[[Any, str, float], list[Row]]] = {
 
 
 # --------------------------------------------------------------------------- payload parsers
+@functools.lru_cache(maxsize=64)
 def _protobuf_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
     """A parser built from the FileDescriptorSet embedded in the file (not our classes)."""
     fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
@@ -277,6 +280,7 @@ def _json_parser(_name: str, _data: bytes) -> Callable[[bytes], Any]:
     return parse
 
 
+@functools.lru_cache(maxsize=64)
 def _ros2_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
     schema = Schema(id=0, name=schema_name, encoding=wk.SCHEMA_ENCODING_ROS2MSG, data=schema_data)
     decoder = Ros2DecoderFactory().decoder_for(wk.ENCODING_CDR, schema)
@@ -498,6 +502,110 @@ def _tcp_table(
     return Decoded(pa.Table.from_arrays(cols, schema=schema), lost)
 
 
+def _cdr_layout_joint_state(first: bytes) -> tuple[list[str], int, list[int], list[int]] | None:
+    """Offsets of a little-endian CDR sensor_msgs/JointState: (names, end of the names
+    block, [position, velocity, effort] array offsets, their count words' offsets), or
+    None if it does not parse."""
+
+    def align(o: int, a: int) -> int:
+        return 4 + ((o - 4 + a - 1) // a) * a  # CDR aligns relative to the body (after 4)
+
+    try:
+        if first[:2] != b"\x00\x01":
+            return None
+        o = 12
+        (flen,) = struct.unpack_from("<I", first, o)
+        o += 4 + flen
+        o = align(o, 4)
+        (count,) = struct.unpack_from("<I", first, o)
+        o += 4
+        names = []
+        for _ in range(count):
+            o = align(o, 4)
+            (n,) = struct.unpack_from("<I", first, o)
+            names.append(first[o + 4 : o + 4 + n - 1].decode("utf-8"))
+            o += 4 + n
+        names_end = o
+        arrays, count_at = [], []
+        for _ in range(3):
+            o = align(o, 4)
+            count_at.append(o)
+            (k,) = struct.unpack_from("<I", first, o)
+            o += 4
+            o = align(o, 8)
+            if k != count:
+                return None
+            arrays.append(o)
+            o += 8 * k
+        if o != len(first):
+            return None
+    except (struct.error, UnicodeDecodeError):
+        return None
+    return names, names_end, arrays, count_at
+
+
+def _joint_state_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
+    """sensor_msgs/JointState in CDR, decoded as arrays when every message has the same
+    joint names and array lengths (the usual case): the layout is then fixed."""
+    pieces = [p for p in pieces if p[1].size]
+    if not pieces:
+        return None
+    buf0, s0, l0, _ = pieces[0]
+    first = buf0[int(s0[0]) : int(s0[0] + l0[0])].tobytes()
+    layout = _cdr_layout_joint_state(first)
+    if layout is None:
+        return None
+    names, names_end, arrays, counts = layout
+    n_j = len(names)
+    if n_j == 0:
+        return None
+    length = len(first)
+    # Bytes 12..names_end (frame id, names) and the count words must equal the first's.
+    fixed = np.frombuffer(first, dtype=np.uint8)[12:names_end]
+    stamps, values, times = [], [], []
+    for buf, starts, lengths, log_times in pieces:
+        if not np.all(lengths == length):
+            return None
+        if not np.all(gather_rows(buf, starts + 12, fixed.size) == fixed):
+            return None
+        for c in counts:
+            words = gather_rows(buf, starts + c, 4).view("<u4").ravel()
+            if not np.all(words == n_j):
+                return None
+        if not (np.all(buf[starts] == 0) and np.all(buf[starts + 1] == 1)):
+            return None
+        head = gather_rows(buf, starts + 4, 8).view("<u4").reshape(-1, 2)
+        stamps.append(head[:, 0].view(np.int32).astype(np.int64) * _NS + head[:, 1])
+        values.append(np.stack([gather_rows(buf, starts + a, 8 * n_j).view("<f8") for a in arrays]))
+        times.append(log_times)
+    stamp = np.concatenate(stamps)
+    v = np.concatenate(values, axis=1)  # (3, n_msgs, n_j): position, velocity, effort
+    log_time = np.concatenate(times)
+    n = stamp.size
+    finite = np.isfinite(v[0]).all(axis=1)
+    lost: Counter[str] = Counter()
+    if not finite.all():
+        lost["non-finite joint position"] = int((~finite).sum())
+        v, stamp, log_time = v[:, finite], stamp[finite], log_time[finite]
+        n = stamp.size
+    joint = pa.DictionaryArray.from_arrays(
+        pa.array(np.tile(np.arange(n_j, dtype=np.int32), n)), pa.array(names)
+    ).cast(pa.string())
+    topic_col = pa.DictionaryArray.from_arrays(
+        pa.array(np.zeros(n * n_j, dtype=np.int32)), pa.array([topic])
+    ).cast(pa.string())
+    cols = [
+        pa.array(np.repeat(log_time, n_j)),
+        pa.array(np.repeat(stamp, n_j)),
+        joint,
+        pa.array(v[0].ravel()),
+        pa.array(v[1].ravel()),
+        pa.array(v[2].ravel()),
+        topic_col,
+    ]
+    return Decoded(pa.Table.from_arrays(cols, schema=SCHEMAS[Role.JOINT_STATE]), lost)
+
+
 # --------------------------------------------------------------------------- entry point
 def decode_channel(
     role: Role,
@@ -513,6 +621,10 @@ def decode_channel(
         fast = _tcp_columnar(pieces, topic)
         if fast is not None:
             return fast
+    if role is Role.JOINT_STATE and message_encoding == wk.ENCODING_CDR:
+        joints = _joint_state_columnar(pieces, topic)
+        if joints is not None:
+            return joints
     if role is Role.TCP_POSE and message_encoding == wk.ENCODING_JSON:
         bulk = _json_tcp_columnar(pieces)
         if bulk is not None:

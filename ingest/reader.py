@@ -13,6 +13,7 @@ import hashlib
 import os
 import struct
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -245,8 +246,12 @@ def _take_chunk(raw: RawLog, data: bytes, index: list[tuple[int, I64, I64]]) -> 
     raw.add_messages(np.frombuffer(data, dtype=np.uint8), channel, log_time, start, length)
 
 
-def scan(path: str | os.PathLike[str]) -> RawLog:
-    """Walk a file's records; keep every message, count what could not be read."""
+def scan(path: str | os.PathLike[str], on_chunk: Callable[[RawLog], None] | None = None) -> RawLog:
+    """Walk a file's records; keep every message, count what could not be read.
+
+    ``on_chunk`` is called after each chunk with the log so far; it may take messages out
+    of ``pending`` (those of channels already defined) to decode them as it goes.
+    """
     path = Path(path)
     try:
         mm, size = fs.open_map(path)
@@ -269,6 +274,8 @@ def scan(path: str | os.PathLike[str]) -> RawLog:
                 raw.damaged = True
                 raw.problems.append(f"chunk records malformed: {exc}")
             chunk = None
+            if on_chunk is not None:
+                on_chunk(raw)
         index.clear()
 
     while True:
@@ -332,6 +339,57 @@ def scan(path: str | os.PathLike[str]) -> RawLog:
     return raw
 
 
+@dataclass
+class _Account:
+    """What became of one channel's messages, fed chunk by chunk."""
+
+    channel: Channel
+    schema: Schema | None
+    role: Role | None
+    read: int = 0
+    lost: int = 0
+    ignored: int = 0
+    reasons: Counter[str] = field(default_factory=Counter)
+    tables: list[pa.Table] = field(default_factory=list)
+
+    @classmethod
+    def for_channel(cls, raw: RawLog, channel: Channel) -> _Account:
+        schema = raw.schemas.get(channel.schema_id)
+        role = wk.role_of(schema.encoding, schema.name) if schema else None
+        return cls(channel, schema, role)
+
+    @property
+    def schema_name(self) -> str:
+        return self.schema.name if self.schema else ""
+
+    def feed(self, pieces: list[Piece]) -> None:
+        n = sum(p[1].size for p in pieces)
+        if n == 0:
+            return
+        self.read += n
+        if self.role is None or self.schema is None:
+            self.ignored += n
+            self.reasons[
+                "ignored: no contract schema" if self.schema else "ignored: no schema"
+            ] += n
+            return
+        if not supported(self.channel.message_encoding):
+            self.lost += n
+            self.reasons[f"unsupported message encoding {self.channel.message_encoding!r}"] += n
+            return
+        got = decode_channel(
+            self.role,
+            self.channel.message_encoding,
+            self.schema.name,
+            self.schema.data,
+            self.channel.topic,
+            pieces,
+        )
+        self.tables.append(got.table)
+        self.lost += got.n_lost
+        self.reasons.update(got.lost)
+
+
 def read_log(path: str | os.PathLike[str]) -> IngestResult:
     """Ingest one MCAP file into canonical tables plus its account."""
     p = Path(path)
@@ -342,53 +400,43 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
     size = p.stat().st_size
     if size < len(_MAGIC):
         raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
-    raw = scan(p)
-    digest = sha256_of(p)
+    accounts: dict[int, _Account] = {}
 
-    parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
+    def account(raw: RawLog, cid: int, pieces: list[Piece]) -> None:
+        acc = accounts.get(cid)
+        if acc is None:
+            acc = accounts[cid] = _Account.for_channel(raw, raw.channels[cid].channel)
+        acc.feed(pieces)
+
+    def on_chunk(raw: RawLog) -> None:
+        # Decode as we go, so that memory holds decoded columns, not every chunk's bytes.
+        for cid in [c for c in raw.pending if c in raw.channels]:
+            account(raw, cid, raw.pending.pop(cid))
+
+    raw = scan(p, on_chunk=on_chunk)
+    digest = sha256_of(p)
     topics: list[TopicStats] = []
-    for buf in raw.channels.values():
-        ch = buf.channel
-        schema = raw.schemas.get(ch.schema_id)
-        schema_name = schema.name if schema else ""
-        role = wk.role_of(schema.encoding, schema.name) if schema else None
-        n = len(buf)
-        chunk_lost = {why: k for (cid, why), k in raw.lost_in_chunks.items() if cid == ch.id and k}
-        reasons: Counter[str] = Counter(chunk_lost)
-        decoded = ignored = lost = 0
-        if role is None:
-            ignored = n
-            if n:
-                reasons["ignored: no contract schema" if schema else "ignored: no schema"] += n
-        elif not supported(ch.message_encoding):
-            lost = n
-            reasons[f"unsupported message encoding {ch.message_encoding!r}"] += n
-        else:
-            assert schema is not None
-            got = decode_channel(
-                role,
-                ch.message_encoding,
-                schema.name,
-                schema.data,
-                ch.topic,
-                buf.pieces,
-            )
-            parts[role].append(got.table)
-            lost = got.n_lost
-            decoded = n - lost
-            reasons.update(got.lost)
-        lost += sum(chunk_lost.values())
+    parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
+    for cid, buf in raw.channels.items():
+        account(raw, cid, buf.pieces)
+        buf.pieces = []
+        acc = accounts[cid]
+        chunk_lost = {why: k for (c, why), k in raw.lost_in_chunks.items() if c == cid and k}
+        acc.reasons.update(chunk_lost)
+        n_chunk_lost = sum(chunk_lost.values())
+        if acc.role is not None:
+            parts[acc.role].extend(acc.tables)
         topics.append(
             TopicStats(
-                topic=ch.topic,
-                schema_name=schema_name,
-                message_encoding=ch.message_encoding,
-                role=role,
-                messages_read=n + sum(chunk_lost.values()),
-                messages_decoded=decoded,
-                messages_ignored=ignored,
-                messages_lost=lost,
-                reasons=tuple(sorted(reasons.items(), key=lambda kv: -kv[1])),
+                topic=acc.channel.topic,
+                schema_name=acc.schema_name,
+                message_encoding=acc.channel.message_encoding,
+                role=acc.role,
+                messages_read=acc.read + n_chunk_lost,
+                messages_decoded=acc.read - acc.lost - acc.ignored,
+                messages_ignored=acc.ignored,
+                messages_lost=acc.lost + n_chunk_lost,
+                reasons=tuple(sorted(acc.reasons.items(), key=lambda kv: -kv[1])),
             )
         )
     # Chunk losses on channels that were never defined anywhere readable.
