@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import resource
 import shutil
 import subprocess
 import sys
@@ -137,13 +136,15 @@ def rerun_convert(path: Path, out: Path) -> None:
 
 
 def peak_rss(hours: float, root: Path) -> tuple[int, float]:
-    """Peak RSS (MiB) of a child that ingests a simulated shift of that many hours."""
+    """Peak RSS (MiB, the child's VmHWM) of ingesting a simulated shift of that many hours."""
     code = f"""
-import sys, resource
+import sys
 sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
 from ingest.reader import read_log
 r = read_log({str(root / f"shift-{hours}h.mcap")!r}).report
-print(r.messages_read, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+# VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (large) parent.
+hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
+print(r.messages_read, hwm)
 """
     out = subprocess.run(
         [sys.executable, "-c", code], check=True, capture_output=True, text=True
@@ -226,7 +227,7 @@ def main() -> int:
             *rss_rows,
         ]
     record("Ingest throughput (bench/ingest.py)", "\n".join(body))
-    _ = resource
+
     return 0
 
 
