@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 from correct.errors import ConfigError, CorrectError, InputShapeError, TableSchemaError
-from correct.pipeline import CorrectConfig, CorrectResult, Tolerances, correct_log
+from correct.pipeline import CorrectConfig, CorrectResult, MethodOverride, Tolerances, correct_log
 from correct.schema import Method, Provenance, Status
-from correct.solvers import PoseFit, lsq5, lsq6, lsq6_robust, two_point
+from correct.solvers import (
+    PoseFit,
+    lsq5,
+    lsq6,
+    lsq6_robust,
+    lsq_constrained,
+    robust,
+    two_point,
+)
 
 __all__ = [
     "ConfigError",
@@ -14,6 +22,7 @@ __all__ = [
     "CorrectResult",
     "InputShapeError",
     "Method",
+    "MethodOverride",
     "PoseFit",
     "Provenance",
     "Status",
@@ -23,5 +32,7 @@ __all__ = [
     "lsq5",
     "lsq6",
     "lsq6_robust",
+    "lsq_constrained",
+    "robust",
     "two_point",
 ]

@@ -34,19 +34,24 @@ def _as_f64(a: npt.ArrayLike) -> F64:
     return np.asarray(a, dtype=np.float64)
 
 
+def _matrix(*entries: F64) -> F64:
+    """``(..., 3, 3)`` from nine same-shaped arrays in row-major order.
+
+    Element assignment into one preallocated array: ``np.stack`` of stacks costs
+    several times more on large batches.
+    """
+    out = np.empty((*entries[0].shape, 3, 3))
+    for idx, value in enumerate(entries):
+        out[..., idx // 3, idx % 3] = value
+    return out
+
+
 def rot_x(angle: npt.ArrayLike) -> F64:
     """Rotation about x by ``angle`` (counter-clockwise positive), paper eq. (1)."""
     a = _as_f64(angle)
     c, s = np.cos(a), np.sin(a)
     one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [
-            np.stack([one, zero, zero], axis=-1),
-            np.stack([zero, c, -s], axis=-1),
-            np.stack([zero, s, c], axis=-1),
-        ],
-        axis=-2,
-    )
+    return _matrix(one, zero, zero, zero, c, -s, zero, s, c)
 
 
 def rot_y(angle: npt.ArrayLike) -> F64:
@@ -54,14 +59,7 @@ def rot_y(angle: npt.ArrayLike) -> F64:
     a = _as_f64(angle)
     c, s = np.cos(a), np.sin(a)
     one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [
-            np.stack([c, zero, s], axis=-1),
-            np.stack([zero, one, zero], axis=-1),
-            np.stack([-s, zero, c], axis=-1),
-        ],
-        axis=-2,
-    )
+    return _matrix(c, zero, s, zero, one, zero, -s, zero, c)
 
 
 def rot_z(angle: npt.ArrayLike) -> F64:
@@ -69,72 +67,51 @@ def rot_z(angle: npt.ArrayLike) -> F64:
     a = _as_f64(angle)
     c, s = np.cos(a), np.sin(a)
     one, zero = np.ones_like(a), np.zeros_like(a)
-    return np.stack(
-        [
-            np.stack([c, -s, zero], axis=-1),
-            np.stack([s, c, zero], axis=-1),
-            np.stack([zero, zero, one], axis=-1),
-        ],
-        axis=-2,
-    )
+    return _matrix(c, -s, zero, s, c, zero, zero, zero, one)
 
 
-def _d_rot_x(angle: F64) -> F64:
-    c, s = np.cos(angle), np.sin(angle)
-    zero = np.zeros_like(angle)
-    return np.stack(
-        [
-            np.stack([zero, zero, zero], axis=-1),
-            np.stack([zero, -s, -c], axis=-1),
-            np.stack([zero, c, -s], axis=-1),
-        ],
-        axis=-2,
-    )
-
-
-def _d_rot_y(angle: F64) -> F64:
-    c, s = np.cos(angle), np.sin(angle)
-    zero = np.zeros_like(angle)
-    return np.stack(
-        [
-            np.stack([-s, zero, c], axis=-1),
-            np.stack([zero, zero, zero], axis=-1),
-            np.stack([-c, zero, -s], axis=-1),
-        ],
-        axis=-2,
-    )
-
-
-def _d_rot_z(angle: F64) -> F64:
-    c, s = np.cos(angle), np.sin(angle)
-    zero = np.zeros_like(angle)
-    return np.stack(
-        [
-            np.stack([-s, -c, zero], axis=-1),
-            np.stack([c, -s, zero], axis=-1),
-            np.stack([zero, zero, zero], axis=-1),
-        ],
-        axis=-2,
-    )
+def _trig(a: npt.ArrayLike, c: npt.ArrayLike, b: npt.ArrayLike) -> tuple[F64, ...]:
+    a_, c_, b_ = np.broadcast_arrays(_as_f64(a), _as_f64(c), _as_f64(b))
+    return np.cos(a_), np.sin(a_), np.cos(c_), np.sin(c_), np.cos(b_), np.sin(b_)
 
 
 def matrix_from_angles(a: npt.ArrayLike, c: npt.ArrayLike, b: npt.ArrayLike = 0.0) -> F64:
-    """``R = Rz(C) · Rx(A) · Ry(B)``; with ``B = 0`` this is the paper's eq. (2)."""
-    a_, c_, b_ = np.broadcast_arrays(_as_f64(a), _as_f64(c), _as_f64(b))
-    return rot_z(c_) @ rot_x(a_) @ rot_y(b_)
+    """``R = Rz(C) · Rx(A) · Ry(B)``; with ``B = 0`` this is the paper's eq. (2).
+
+    Multiplied out, so that a batch costs six trigonometric calls and a few products.
+    """
+    ca, sa, cc, sc, cb, sb = _trig(a, c, b)
+    ssb, scb = sa * sb, sa * cb
+    return _matrix(
+        cc * cb - sc * ssb, -sc * ca, cc * sb + sc * scb,
+        sc * cb + cc * ssb, cc * ca, sc * sb - cc * scb,
+        -ca * sb, sa, ca * cb,
+    )  # fmt: skip
 
 
 def d_matrix_from_angles(
     a: npt.ArrayLike, c: npt.ArrayLike, b: npt.ArrayLike = 0.0
 ) -> tuple[F64, F64, F64]:
     """Partial derivatives ``(∂R/∂A, ∂R/∂C, ∂R/∂B)`` of :func:`matrix_from_angles`."""
-    a_, c_, b_ = np.broadcast_arrays(_as_f64(a), _as_f64(c), _as_f64(b))
-    rz, rx, ry = rot_z(c_), rot_x(a_), rot_y(b_)
-    return (
-        rz @ _d_rot_x(a_) @ ry,
-        _d_rot_z(c_) @ rx @ ry,
-        rz @ rx @ _d_rot_y(b_),
-    )
+    ca, sa, cc, sc, cb, sb = _trig(a, c, b)
+    zero = np.zeros_like(ca)
+    ssb, scb = sa * sb, sa * cb
+    d_a = _matrix(
+        -sc * ca * sb, sc * sa, sc * ca * cb,
+        cc * ca * sb, -cc * sa, -cc * ca * cb,
+        ssb, ca, -scb,
+    )  # fmt: skip
+    d_c = _matrix(
+        -sc * cb - cc * ssb, -cc * ca, -sc * sb + cc * scb,
+        cc * cb - sc * ssb, -sc * ca, cc * sb + sc * scb,
+        zero, zero, zero,
+    )  # fmt: skip
+    d_b = _matrix(
+        -cc * sb - sc * scb, zero, cc * cb - sc * ssb,
+        -sc * sb + cc * scb, zero, sc * cb + cc * ssb,
+        -ca * cb, zero, -ca * sb,
+    )  # fmt: skip
+    return d_a, d_c, d_b
 
 
 def angles_from_matrix(rotation: npt.ArrayLike) -> tuple[F64, F64, F64]:
@@ -165,14 +142,11 @@ def quat_to_matrix(quat_wxyz: npt.ArrayLike) -> F64:
     """Rotation matrix of a (normalised on the way) scalar-first quaternion."""
     q = quat_normalize(quat_wxyz)
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-        ],
-        axis=-2,
-    )
+    return _matrix(
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    )  # fmt: skip
 
 
 def matrix_to_quat(rotation: npt.ArrayLike) -> F64:

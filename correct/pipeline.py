@@ -15,12 +15,21 @@ Association rules (shared/CONTRACT.md, refined where the contract is silent):
   their ``log_time_ns``; a re-run of a part id therefore gets only its own points.
   Feature rows outside every window of their part are dropped and counted in
   ``warnings``.
-- **Method** (``CorrectConfig.method``): ``auto`` uses the paper's closed-form
+- **Method** (``CorrectConfig.method``, per program in ``CorrectConfig.programs``, per
+  fixture in ``CorrectConfig.fixtures``; a fixture's settings win over its program's,
+  which win over the run's): ``auto`` uses the paper's closed-form
   :func:`~correct.solvers.two_point` for 2 points and weighted 6-DOF least squares for 3
-  or more (with leave-one-out outlier rejection from 4 points on); fewer than 2 points
-  are ``insufficient_points`` with method ``none``. ``two_point`` uses the first two
-  points by log time (the others get residuals against that solution but do not enter
-  the fit statistics); ``lsq6`` and ``lsq5`` use all points.
+  or more (with leave-one-out outlier rejection from ``outlier_min_points`` points on).
+  ``two_point`` uses the first two points by log time (the others get residuals
+  against that solution but do not enter the fit statistics); ``lsq5`` (the paper's
+  model by least squares), ``lsq6``, ``z_rotation`` (rotation about z and
+  translation) and ``translation`` use all points, with outlier rejection like
+  ``auto``. ``lock`` holds further parameters of ``(A, C, B, px, py, pz)`` at 0 (not
+  with ``two_point``; ``auto`` with locks is a locked least-squares fit for every part).
+  Too few points for the method (2 for ``two_point``/``auto``/``lsq5``, 3 for
+  ``lsq6``, 1 for ``translation``; with locks, what the free parameters need) are
+  ``insufficient_points`` with method ``none``. A fit whose scaled normal matrix has a
+  condition number above ``max_condition`` is ``degenerate`` ("ill-conditioned").
 - **Program.** The latest program message (``program_id``, ``log_time_ns``) with the
   part's ``program_id`` and ``log_time_ns`` not after the part's start. Without one the
   part's ``status_reason`` says "no program", it has no ``programs`` rows and null path
@@ -42,7 +51,7 @@ Association rules (shared/CONTRACT.md, refined where the contract is silent):
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -55,18 +64,33 @@ from correct import schema as out
 from correct.errors import ConfigError, TableSchemaError
 from correct.geometry import apply, matrix_to_quat, quat_multiply, quat_normalize, quat_to_matrix
 from correct.schema import Method, Provenance, Status
-from correct.solvers import PoseFit, lsq5, lsq6, lsq6_robust, two_point
+from correct.solvers import (
+    PARAMS,
+    PoseFit,
+    free_params,
+    lsq5,
+    lsq6,
+    lsq_constrained,
+    robust,
+    two_point,
+)
 from ingest.schema import SCHEMAS as IN_SCHEMAS
 from ingest.schema import Role
 
-__all__ = ["CorrectConfig", "CorrectResult", "Tolerances", "correct_log"]
+__all__ = ["CorrectConfig", "CorrectResult", "MethodOverride", "Tolerances", "correct_log"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 Bool = npt.NDArray[np.bool_]
 
-MethodName = Literal["auto", "two_point", "lsq6", "lsq5"]
-_METHODS: tuple[str, ...] = ("auto", "two_point", "lsq6", "lsq5")
+MethodName = Literal["auto", "two_point", "lsq5", "lsq6", "z_rotation", "translation"]
+_METHODS: tuple[str, ...] = ("auto", "two_point", "lsq5", "lsq6", "z_rotation", "translation")
+# Locks implied by a method name (the rest come from ``lock``).
+_METHOD_LOCKS: dict[str, tuple[str, ...]] = {
+    "lsq5": ("B",),
+    "z_rotation": ("A", "B"),
+    "translation": ("A", "C", "B"),
+}
 
 EVENT_START = "start"
 EVENT_END = "end"
@@ -106,19 +130,52 @@ class Tolerances:
                 raise ConfigError(f"tolerances.{name}", value, "must be a number > 0")
 
 
+def _check_method(option: str, method: str, lock: tuple[str, ...]) -> None:
+    if method not in _METHODS:
+        raise ConfigError(option + "method", method, f"must be one of {', '.join(_METHODS)}")
+    if not isinstance(lock, tuple) or any(name not in PARAMS for name in lock):
+        raise ConfigError(option + "lock", lock, f"must be a list of names among {PARAMS}")
+    if lock and method == "two_point":
+        raise ConfigError(
+            option + "lock", lock, "two_point is the paper's closed form; it takes no locks"
+        )
+    if set(PARAMS) <= set(lock) | set(_METHOD_LOCKS.get(method, ())):
+        raise ConfigError(option + "lock", lock, "leaves no parameter to fit")
+
+
+@dataclass(frozen=True)
+class MethodOverride:
+    """Method settings of one program or fixture; ``None`` keeps the inherited value."""
+
+    method: MethodName | None = None
+    lock: tuple[str, ...] | None = None
+    outlier_k_sigma: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.method is not None or self.lock is not None:
+            _check_method("", self.method or "lsq6", self.lock or ())
+        if self.outlier_k_sigma is not None and not self.outlier_k_sigma > 0.0:
+            raise ConfigError("outlier_k_sigma", self.outlier_k_sigma, "must be > 0")
+
+
 @dataclass(frozen=True)
 class CorrectConfig:
     """Options of :func:`correct_log`.
 
     Attributes:
-        method: ``auto``, ``two_point``, ``lsq6`` or ``lsq5`` (see the module docstring).
+        method: ``auto``, ``two_point``, ``lsq5``, ``lsq6``, ``z_rotation`` or
+            ``translation`` (see the module docstring).
+        lock: parameters among ``A, C, B, px, py, pz`` held at 0 (per-axis locks).
+        programs, fixtures: :class:`MethodOverride` by ``program_id`` / ``fixture_id``.
         tolerances: the gates of ``out_of_tolerance``.
-        reject_outliers: leave-one-out outlier rejection for ``auto`` / ``lsq6`` with at
-            least ``outlier_min_points`` points.
+        reject_outliers: leave-one-out outlier rejection for the least-squares methods
+            with at least ``outlier_min_points`` points.
         outlier_k_sigma, outlier_floor_mm: a point is an outlier when its left-out
             residual exceeds ``outlier_k_sigma · max(sigma_mm, outlier_floor_mm)``.
         outlier_min_points: fewest inliers a part must keep to test for an outlier.
         max_small_angle_deg: the paper's small-angle range for choosing the root of A.
+        max_condition: a fit whose scaled normal matrix has a larger condition number
+            is ``degenerate`` (ill-conditioned); 1 is a well spread cloud.
         collinear_fallback: ``auto`` only: refit parts whose 3+ points are collinear with
             the paper's 5-DOF model (``lsq5``) instead of reporting them degenerate.
         path_chunk_elements: bound on sample × segment distance evaluations held in
@@ -126,18 +183,26 @@ class CorrectConfig:
     """
 
     method: MethodName = "auto"
+    lock: tuple[str, ...] = ()
+    programs: dict[str, MethodOverride] = field(default_factory=dict)
+    fixtures: dict[str, MethodOverride] = field(default_factory=dict)
     tolerances: Tolerances = field(default_factory=Tolerances)
     reject_outliers: bool = True
     outlier_k_sigma: float = 5.0
     outlier_floor_mm: float = 0.01
     outlier_min_points: int = 4
     max_small_angle_deg: float = 10.0
+    max_condition: float = 1e6
     collinear_fallback: bool = False
-    path_chunk_elements: int = 1 << 16
+    path_chunk_elements: int = 1 << 17
 
     def __post_init__(self) -> None:
-        if self.method not in _METHODS:
-            raise ConfigError("method", self.method, f"must be one of {', '.join(_METHODS)}")
+        _check_method("", self.method, self.lock)
+        for option, table in (("programs", self.programs), ("fixtures", self.fixtures)):
+            if not isinstance(table, dict) or not all(
+                isinstance(k, str) and isinstance(v, MethodOverride) for k, v in table.items()
+            ):
+                raise ConfigError(option, table, "must map ids to MethodOverride")
         if not self.outlier_k_sigma > 0.0:
             raise ConfigError("outlier_k_sigma", self.outlier_k_sigma, "must be > 0")
         if not self.outlier_floor_mm >= 0.0:
@@ -146,8 +211,66 @@ class CorrectConfig:
             raise ConfigError("outlier_min_points", self.outlier_min_points, "must be >= 4")
         if not 0.0 < self.max_small_angle_deg < 90.0:
             raise ConfigError("max_small_angle_deg", self.max_small_angle_deg, "must be in (0, 90)")
+        if not self.max_condition >= 1.0:
+            raise ConfigError("max_condition", self.max_condition, "must be >= 1")
         if self.path_chunk_elements < 1:
             raise ConfigError("path_chunk_elements", self.path_chunk_elements, "must be >= 1")
+
+
+@dataclass(frozen=True)
+class _Setup:
+    """The method settings in force for a group of parts."""
+
+    method: str
+    lock: tuple[str, ...]
+    outlier_k_sigma: float
+
+    @property
+    def free(self) -> tuple[bool, ...]:
+        return free_params((*_METHOD_LOCKS.get(self.method, ()), *self.lock))
+
+    @property
+    def need(self) -> int:
+        """Fewest points the method needs."""
+        if self.method in ("two_point", "lsq5") or (self.method == "auto" and not self.lock):
+            return 2
+        n_rot = sum(self.free[:3])
+        return 1 if n_rot == 0 else (2 if n_rot <= 2 else 3)
+
+
+def _setups(
+    cfg: CorrectConfig, program_id: pa.Array, fixture_id: pa.Array
+) -> tuple[list[_Setup], I64]:
+    """The distinct settings in force and, per part, the index of its own."""
+    n = len(program_id)
+    base = _Setup(cfg.method, cfg.lock, cfg.outlier_k_sigma)
+    if not cfg.programs and not cfg.fixtures:
+        return [base], np.zeros(n, dtype=np.int64)
+    p_code, f_code = _codes(program_id), _codes(fixture_id)
+    pair = p_code[0] * (int(f_code[0].max(initial=0)) + 1) + f_code[0]
+    uniq, first, inverse = np.unique(pair, return_index=True, return_inverse=True)
+    programs, fixtures = program_id.to_pylist(), fixture_id.to_pylist()
+    setups: list[_Setup] = []
+    index: dict[_Setup, int] = {}
+    of_pair = np.zeros(uniq.size, dtype=np.int64)
+    for u, row in enumerate(first.tolist()):
+        setup = base
+        for override in (cfg.programs.get(programs[row]), cfg.fixtures.get(fixtures[row])):
+            if override is None:
+                continue
+            setup = _Setup(
+                override.method if override.method is not None else setup.method,
+                override.lock if override.lock is not None else setup.lock,
+                override.outlier_k_sigma
+                if override.outlier_k_sigma is not None
+                else setup.outlier_k_sigma,
+            )
+        _check_method(f"part settings (program {programs[row]!r}, fixture {fixtures[row]!r}): ",
+                      setup.method, setup.lock)  # fmt: skip
+        of_pair[u] = index.setdefault(setup, len(setups))
+        if of_pair[u] == len(setups):
+            setups.append(setup)
+    return setups, of_pair[inverse.reshape(-1)]
 
 
 @dataclass(frozen=True)
@@ -395,6 +518,10 @@ class _Solution:
     fitted: F64 = field(init=False)
     residual_mm: F64 = field(init=False)
     outlier: Bool = field(init=False)
+    condition: F64 = field(init=False)
+    chi2: F64 = field(init=False)
+    locked: npt.NDArray[np.object_] = field(init=False)
+    need: I64 = field(init=False)
 
     def __post_init__(self) -> None:
         p, f = self.n_parts, self.n_feat
@@ -414,6 +541,10 @@ class _Solution:
         self.fitted = np.full((f, 3), np.nan)
         self.residual_mm = np.full(f, np.nan)
         self.outlier = np.zeros(f, dtype=bool)
+        self.condition = np.full(p, np.nan)
+        self.chi2 = np.full(p, np.nan)
+        self.locked = np.full(p, "", dtype=object)
+        self.need = np.zeros(p, dtype=np.int64)
 
     def store(
         self, parts: I64, rows: I64, fit: PoseFit, nom: F64, meas: F64, used_cols: int | None
@@ -431,6 +562,9 @@ class _Solution:
         self.sigma[parts] = fit.sigma
         self.fit_rms[parts] = fit.fit_rms_mm
         self.fit_max[parts] = fit.fit_max_mm
+        self.condition[parts] = fit.condition
+        self.chi2[parts] = fit.chi2_reduced
+        self.locked[parts] = ",".join(fit.locked)
         if used_cols is None:
             fitted, resid, outlier = fit.fitted, fit.residual_mm, fit.outlier
         else:
@@ -444,8 +578,42 @@ class _Solution:
         self.outlier[rows] = outlier
 
 
+def _solver_for(config: CorrectConfig, setup: _Setup, k: int) -> Callable[..., PoseFit]:
+    """``solve(nom, meas, sig) -> PoseFit`` for ``k`` points under ``setup``."""
+    mc = config.max_condition
+    msa = config.max_small_angle_deg
+    method, lock = setup.method, setup.lock
+
+    def base(nom: F64, meas: F64, sig: F64, mask: Bool | None = None) -> PoseFit:
+        if method == "lsq5":
+            return lsq5(nom, meas, sig, mask=mask, lock=lock, max_small_angle_deg=msa,
+                        max_condition=mc)  # fmt: skip
+        locks = (*_METHOD_LOCKS.get(method, ()), *lock)
+        if locks:
+            return lsq_constrained(nom, meas, sig, lock=locks, mask=mask, max_condition=mc)
+        return lsq6(nom, meas, sig, mask=mask, max_condition=mc)
+
+    if config.reject_outliers and k >= config.outlier_min_points:
+
+        def solve(nom: F64, meas: F64, sig: F64) -> PoseFit:
+            return robust(
+                base,
+                nom,
+                meas,
+                sig,
+                k_sigma=setup.outlier_k_sigma,
+                floor_mm=config.outlier_floor_mm,
+                min_points=config.outlier_min_points,
+            )
+
+        return solve
+    return base
+
+
 def _solve(
     config: CorrectConfig,
+    setups: list[_Setup],
+    setup_of_part: I64,
     counts: I64,
     offsets: I64,
     nominal: F64,
@@ -454,40 +622,42 @@ def _solve(
     n_feat: int,
 ) -> _Solution:
     sol = _Solution(counts.size, n_feat)
-    need = {"auto": 2, "two_point": 2, "lsq6": 3, "lsq5": 2}[config.method]
-    sol.insufficient[:] = counts < need
-    for k in np.unique(counts[counts >= need]).tolist():
-        parts = np.flatnonzero(counts == k)
+    needs = np.array([st.need for st in setups], dtype=np.int64)
+    sol.need[:] = needs[setup_of_part]
+    sol.insufficient[:] = counts < sol.need
+    group = setup_of_part * (int(counts.max(initial=0)) + 1) + counts
+    for g in np.unique(group[~sol.insufficient]).tolist():
+        parts = np.flatnonzero((group == g) & ~sol.insufficient)
+        setup = setups[int(setup_of_part[parts[0]])]
+        k = int(counts[parts[0]])
         rows = offsets[parts][:, None] + np.arange(k)[None, :]
         nom, meas, sig = nominal[rows], measured[rows], sigma[rows]
         used_cols: int | None = None
         fit: PoseFit
-        if config.method == "two_point" or (config.method == "auto" and k == 2):
+        if setup.method == "two_point" or (setup.method == "auto" and not setup.lock and k == 2):
             fit = two_point(
-                nom[:, :2], meas[:, :2], sig[:, :2], max_small_angle_deg=config.max_small_angle_deg
+                nom[:, :2],
+                meas[:, :2],
+                sig[:, :2],
+                max_small_angle_deg=config.max_small_angle_deg,
+                max_condition=config.max_condition,
             )
             used_cols = 2 if k > 2 else None
-        elif config.method == "lsq5":
-            fit = lsq5(nom, meas, sig, max_small_angle_deg=config.max_small_angle_deg)
-        elif config.reject_outliers and k >= config.outlier_min_points:
-            fit = lsq6_robust(
-                nom,
-                meas,
-                sig,
-                k_sigma=config.outlier_k_sigma,
-                floor_mm=config.outlier_floor_mm,
-                min_points=config.outlier_min_points,
-            )
         else:
-            fit = lsq6(nom, meas, sig)
+            fit = _solver_for(config, setup, k)(nom, meas, sig)
         sol.store(parts, rows, fit, nom, meas, used_cols)
-        if config.method == "auto" and config.collinear_fallback and fit.method is Method.LSQ6:
+        if setup.method == "auto" and config.collinear_fallback and fit.method is Method.LSQ6:
             redo = np.flatnonzero(
                 fit.degenerate & np.char.startswith(np.asarray(fit.reason, dtype=str), "collinear")
             )
             if redo.size:
                 fit5 = lsq5(
-                    nom[redo], meas[redo], sig[redo], max_small_angle_deg=config.max_small_angle_deg
+                    nom[redo],
+                    meas[redo],
+                    sig[redo],
+                    lock=setup.lock,
+                    max_small_angle_deg=config.max_small_angle_deg,
+                    max_condition=config.max_condition,
                 )
                 sol.store(parts[redo], rows[redo], fit5, nom[redo], meas[redo], None)
     return sol
@@ -498,13 +668,21 @@ def _point_to_polyline(
 ) -> tuple[F64, I64]:
     """Distance of each sample to its part's polyline and the nearest segment index.
 
-    Brute force over the part's segments, vectorised over samples: samples are grouped
-    by their part's waypoint count and processed in chunks of at most ``chunk``
-    sample-segment pairs; coordinates are kept as separate (n, S) planes.
+    Exact brute force over the part's segments, organised per part: the samples of a
+    part share its segments, so a batch of parts with the same waypoint count is
+    padded to ``(parts, samples, 3)`` and the products ``p·a`` and ``p·(b - a)`` with
+    every segment ``[a, b]`` are batched matrix products — no per-sample gather of
+    segment data. Coordinates are taken relative to the part's first waypoint, the
+    squared distance to each segment is expanded (``|p-a|² - 2 t (p-a)·ab + t²|ab|²``,
+    ``t`` clamped to [0, 1]) to pick the nearest segment, and the distance to that one
+    is then recomputed directly, so cancellation in the expansion cannot leak into the
+    result. A batch holds at most ``chunk`` sample × segment pairs (parts are sorted by
+    sample count so that padding stays small).
     """
-    dist = np.full(samples.shape[0], np.nan)
-    seg = np.full(samples.shape[0], -1, dtype=np.int64)
-    if vertices.shape[0] == 0:
+    n_samples = samples.shape[0]
+    dist = np.full(n_samples, np.nan)
+    seg = np.full(n_samples, -1, dtype=np.int64)
+    if vertices.shape[0] == 0 or n_samples == 0:
         return dist, seg
     # Segment i starts at vertex i and ends at vertex i + 1 (a single waypoint: a point).
     last = np.zeros(vertices.shape[0], dtype=bool)
@@ -513,29 +691,60 @@ def _point_to_polyline(
     ab = vertices[nxt] - vertices
     len2 = np.sum(ab * ab, axis=1)
     inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
-    ax, ay, az = (np.ascontiguousarray(vertices[:, i]) for i in range(3))
-    bx, by, bz = (np.ascontiguousarray(ab[:, i]) for i in range(3))
-    n_wp = wp_count[part_of_sample]
-    for count in np.unique(n_wp[n_wp > 0]).tolist():
-        sel = np.flatnonzero(n_wp == count)
+
+    order = np.argsort(part_of_sample, kind="stable")
+    s_count = np.bincount(part_of_sample, minlength=wp_count.size).astype(np.int64)
+    s_start = np.cumsum(s_count) - s_count
+    todo = (s_count > 0) & (wp_count > 0)
+    for count in np.unique(wp_count[todo]).tolist():
         n_seg = max(count - 1, 1)
-        step = max(chunk // n_seg, 1)
-        for lo in range(0, sel.size, step):
-            idx = sel[lo : lo + step]
-            first = wp_offset[part_of_sample[idx]][:, None] + np.arange(n_seg)[None, :]
-            dx = samples[idx, 0][:, None] - ax[first]
-            dy = samples[idx, 1][:, None] - ay[first]
-            dz = samples[idx, 2][:, None] - az[first]
-            sx, sy, sz = bx[first], by[first], bz[first]
-            t = (dx * sx + dy * sy + dz * sz) * inv_len2[first]
+        parts = np.flatnonzero(todo & (wp_count == count))
+        parts = parts[np.argsort(s_count[parts], kind="stable")]
+        c = s_count[parts]
+        lo = 0
+        while lo < parts.size:
+            # Largest hi with (hi - lo) · c[hi - 1] · n_seg <= chunk (at least one part).
+            cost = (np.arange(1, parts.size - lo + 1) * c[lo:] * n_seg).astype(np.int64)
+            hi = lo + max(int(np.searchsorted(cost, chunk, side="right")), 1)
+            p_ids = parts[lo:hi]
+            m = int(c[hi - 1])
+            cols = np.arange(m)
+            valid = cols[None, :] < s_count[p_ids][:, None]
+            idx = s_start[p_ids][:, None] + np.where(valid, cols[None, :], 0)
+            rows = order[idx]  # (np, m) sample rows, padded with the part's first
+            origin = vertices[wp_offset[p_ids]]
+            pts = np.empty((p_ids.size, m, 4))
+            pts[:, :, :3] = samples[rows] - origin[:, None, :]
+            pts[:, :, 3] = 1.0
+            seg_ids = wp_offset[p_ids][:, None] + np.arange(n_seg)[None, :]
+            a = vertices[seg_ids] - origin[:, None, :]
+            d = ab[seg_ids]
+            # One product gives, per sample and segment, |a|² - 2 p·a (the squared
+            # distance to a, up to |p|²) and (p - a)·ab: homogeneous coordinates.
+            mat = np.empty((2, p_ids.size, 4, n_seg))
+            mat[0, :, :3] = -2.0 * np.swapaxes(a, 1, 2)
+            mat[0, :, 3] = np.einsum("psi,psi->ps", a, a)
+            mat[1, :, :3] = np.swapaxes(d, 1, 2)
+            mat[1, :, 3] = -np.einsum("psi,psi->ps", a, d)
+            d2 = pts @ mat[0]
+            num = pts @ mat[1]
+            t = num * inv_len2[seg_ids][:, None, :]
             np.clip(t, 0.0, 1.0, out=t)
-            dx -= t * sx
-            dy -= t * sy
-            dz -= t * sz
-            d2 = dx * dx + dy * dy + dz * dz
-            best = np.argmin(d2, axis=1)
-            dist[idx] = np.sqrt(d2[np.arange(idx.size), best])
-            seg[idx] = best
+            # |p - a - t ab|² - |p|² = (|a|² - 2 p·a) + t (t |ab|² - 2 (p - a)·ab)
+            w = t * len2[seg_ids][:, None, :]
+            w -= 2.0 * num
+            w *= t
+            d2 += w
+            best = np.argmin(d2, axis=2)
+            r = rows[valid]
+            b = best[valid]
+            first = seg_ids[:, 0][:, None].repeat(m, axis=1)[valid] + b
+            diff = samples[r] - vertices[first]
+            tt = np.clip(np.sum(diff * ab[first], axis=1) * inv_len2[first], 0.0, 1.0)
+            diff -= tt[:, None] * ab[first]
+            dist[r] = np.sqrt(np.sum(diff * diff, axis=1))
+            seg[r] = b
+            lo = hi
     return dist, seg
 
 
@@ -591,7 +800,8 @@ def correct_log(
     nominal = _xyz(feats, "nominal_")[f_rows]
     measured = _xyz(feats, "measured_")[f_rows]
     sigma = _f(feats, "sigma_mm")[f_rows]
-    sol = _solve(cfg, counts, offsets, nominal, measured, sigma, f_rows.size)
+    setups, setup_of_part = _setups(cfg, program_id, fixture_id)
+    sol = _solve(cfg, setups, setup_of_part, counts, offsets, nominal, measured, sigma, f_rows.size)
 
     # ---- calibration T_W_O
     tf = t[Role.TRANSFORM]
@@ -698,13 +908,16 @@ def correct_log(
     incomplete = ~parts.complete
     findings.append((incomplete, np.full(int(incomplete.sum()), "no end event (incomplete)")))
     ins = sol.insufficient
-    need = {"auto": 2, "two_point": 2, "lsq6": 3, "lsq5": 2}[cfg.method]
+    method_names = np.array([st.method for st in setups], dtype=object)[setup_of_part[ins]]
     findings.append(
         (
             ins,
             np.char.add(
-                np.char.mod("%d feature point(s), need at least ", counts[ins]),
-                f"{need} for method {cfg.method}",
+                np.char.add(
+                    np.char.mod("%d feature point(s), need at least ", counts[ins]),
+                    np.char.mod("%d for method ", sol.need[ins]),
+                ),
+                method_names.astype(str),
             ),
         )
     )
@@ -769,6 +982,9 @@ def correct_log(
         "sigma_pz_mm": _f64_col(sol.sigma[:, 5]),
         "fit_rms_mm": _f64_col(sol.fit_rms),
         "fit_max_mm": _f64_col(sol.fit_max),
+        "dof_locked": pa.array(sol.locked, type=pa.string()),
+        "condition_number": _f64_col(sol.condition),
+        "chi2_reduced": _f64_col(sol.chi2),
         "path_rms_mm": _f64_col(path_rms),
         "path_max_mm": _f64_col(path_max),
         "n_path_samples": _i64_col(n_samples),

@@ -27,6 +27,8 @@ class Method(StrEnum):
     TWO_POINT = "two_point"
     LSQ5 = "lsq5"
     LSQ6 = "lsq6"
+    Z_ROTATION = "z_rotation"  # rotation about z and translation
+    TRANSLATION = "translation"  # translation only
     NONE = "none"
 
 
@@ -85,6 +87,12 @@ PARTS = pa.schema(
         _f("sigma_pz_mm", "mm"),
         _f("fit_rms_mm", "mm"),
         _f("fit_max_mm", "mm"),
+        # Parameters held at 0 by the method ("B" for the paper's model), comma-separated.
+        _s("dof_locked", nullable=True),
+        # Condition number of the fit's scaled normal matrix (1 = well spread points).
+        _f("condition_number"),
+        # Σ (residual / sigma_mm)² / degrees of freedom; ≈ 1 when the sigmas are right.
+        _f("chi2_reduced"),
         _f("path_rms_mm", "mm"),
         _f("path_max_mm", "mm"),
         pa.field("n_path_samples", pa.int64(), nullable=False),

@@ -39,10 +39,29 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     run = sub.add_parser("run", help="ingest, correct, store Parquet and write .rrd")
-    run.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap")
-    run.add_argument("--out", required=True, type=Path, metavar="DIR")
+    run.add_argument(
+        "logs", nargs="+", metavar="LOG", help="MCAP files, directories, globs or s3:// URIs"
+    )
+    run.add_argument("--out", required=True, metavar="DIR", help="store: a directory or s3://")
     run.add_argument("--config", type=Path, metavar="FILE.toml", help="solver and tolerances")
     run.add_argument("--no-recording", action="store_true", help="skip the .rrd")
+    run.add_argument(
+        "--jobs", "-j", type=int, metavar="N", help="parallel logs (default: the core count)"
+    )
+    run.add_argument(
+        "--force", action="store_true", help="reprocess logs already in the store as configured"
+    )
+    run.add_argument("--engine", choices=("local", "dask"), default="local")
+    run.add_argument("--scheduler", metavar="ADDRESS", help="dask scheduler (tcp://host:8786)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    run.add_argument(
+        "--program",
+        nargs="+",
+        action="extend",
+        type=Path,
+        metavar="FILE",
+        help="nominal programs as RAPID .mod or KRL .src/.dat files, matched by program id",
+    )
 
     ing = sub.add_parser("ingest", help="write the canonical tables and the ingest report")
     ing.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap")
@@ -58,6 +77,24 @@ def _parser() -> argparse.ArgumentParser:
     demo.add_argument("--dir", type=Path, default=Path("posetrail-demo"), metavar="DIR")
     demo.add_argument("--parts", type=int, default=40, metavar="N")
     demo.add_argument("--encoding", choices=("ros2", "json", "protobuf"), default="ros2")
+
+    trace = sub.add_parser("trace", help="write (or open) the recording of one part's runs")
+    trace.add_argument("part_id", metavar="PART_ID")
+    trace.add_argument("--store", required=True, type=Path, metavar="DIR")
+    trace.add_argument("--rrd", type=Path, metavar="FILE", help="default trace-<PART_ID>.rrd")
+    trace.add_argument("--open", action="store_true", help="start the rerun viewer on it")
+
+    audit = sub.add_parser("audit", help="post-shift report: summary table, SPC, HTML")
+    audit.add_argument("store", type=Path, metavar="DIR")
+    audit.add_argument("--html", type=Path, metavar="FILE", help="write the HTML report")
+
+    export = sub.add_parser("export", help="write corrected programs as RAPID, KRL or CSV")
+    export.add_argument("part_ids", nargs="*", metavar="PART_ID", help="parts to export")
+    export.add_argument("--all", action="store_true", help="every part with a corrected program")
+    export.add_argument("--store", required=True, type=Path, metavar="DIR")
+    export.add_argument("--format", required=True, choices=("rapid", "krl", "csv"))
+    export.add_argument("--out", required=True, type=Path, metavar="DIR")
+    export.add_argument("--only-ok", action="store_true", help="skip parts not ok")
     return p
 
 
@@ -76,22 +113,30 @@ def _load_config(path: Path | None) -> CorrectConfig:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .pipeline import process_log
-    from .summary import print_run_summary
+    from .batch import BatchOptions, print_batch_summary, run_batch
 
     config = _load_config(args.config)
-    _check_inputs(args.logs)
-    args.out.mkdir(parents=True, exist_ok=True)
-    t0 = time.perf_counter()
-    outcomes, failures = [], []
-    for path in args.logs:
-        try:
-            outcomes.append(process_log(path, args.out, config, recording=not args.no_recording))
-        except UnreadableLogError as exc:
-            failures.append(str(exc))
-            print(f"posetrail: error: {exc}", file=sys.stderr)
-    print_run_summary(outcomes, args.out, time.perf_counter() - t0)
-    return EXIT_UNREADABLE if failures else EXIT_OK
+    # Extra keyword options of process_log go here; they travel to every worker and
+    # take part in the run key, so changing one reprocesses the logs.
+    options: dict[str, object] = {}
+    if args.program:
+        from .export import load_program_files
+
+        options["extra_programs"] = load_program_files(args.program)
+    opts = BatchOptions(
+        out=args.out,
+        config=config,
+        recording=not args.no_recording,
+        force=args.force,
+        jobs=args.jobs,
+        engine=args.engine,
+        scheduler=args.scheduler,
+        options=options,
+        progress=not args.no_progress,
+    )
+    result = run_batch(args.logs, opts)
+    print_batch_summary(result, args.out)
+    return EXIT_UNREADABLE if result.failed else EXIT_OK
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
@@ -152,11 +197,61 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_trace(args: argparse.Namespace) -> int:
+    from .trace import UnknownPartError, open_viewer, print_trace, trace_part
+
+    try:
+        result = trace_part(args.store, args.part_id, args.rrd)
+    except UnknownPartError as exc:
+        print(f"posetrail: error: {exc}", file=sys.stderr)
+        return EXIT_UNREADABLE
+    print_trace(result)
+    if args.open:
+        print(f"viewer started (pid {open_viewer(result.rrd)})")
+    return EXIT_OK
+
+
+def _cmd_audit(args: argparse.Namespace) -> int:
+    from .audit import audit_store, print_audit, write_html
+
+    report = audit_store(args.store)
+    print_audit(report)
+    if args.html is not None:
+        size = write_html(report, args.html)
+        print(f"HTML report: {args.html} ({size / 1024:.0f} KiB)")
+    return EXIT_OK
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import export_programs
+
+    if bool(args.part_ids) == bool(args.all):
+        raise UsageError("export: give PART_ID... or --all (not both)")
+    report = export_programs(
+        args.store,
+        args.out,
+        args.format,
+        None if args.all else args.part_ids,
+        only_ok=args.only_ok,
+    )
+    for item, paths in report.written:
+        names = " ".join(p.name for p in paths)
+        print(f"{item.part['part_id']!r} (part_seq {item.part['part_seq']}): {names}")
+    for part_id, reason in report.skipped:
+        print(f"posetrail: skipped {part_id!r}: {reason}", file=sys.stderr)
+    print(f"{len(report.written)} program(s) in {args.out}, {len(report.skipped)} skipped")
+    # Named parts that could not be exported are a failure; with --all they are results.
+    return EXIT_UNREADABLE if report.skipped and not args.all else EXIT_OK
+
+
 _COMMANDS = {
     "run": _cmd_run,
     "ingest": _cmd_ingest,
     "simulate": _cmd_simulate,
     "demo": _cmd_demo,
+    "trace": _cmd_trace,
+    "audit": _cmd_audit,
+    "export": _cmd_export,
 }
 
 

@@ -1,13 +1,26 @@
 """TOML configuration → ``CorrectConfig``; unknown keys and wrong types are named.
 
 ```toml
-method = "auto"          # auto | two_point | lsq6 ...
+method = "auto"          # auto | two_point | lsq5 | lsq6 | z_rotation | translation
+lock = []                # parameters held at 0, among A, C, B, px, py, pz
+max_condition = 1e6      # ill-conditioned fits above this are degenerate
 
 [tolerances]
 max_translation_mm = 5.0
-path_max_mm = 0.5
+max_rotation_deg = 2.0
+max_fit_rms_mm = 0.05
+max_fit_max_mm = 0.1
+max_path_max_mm = 0.5
+
+[programs."PRG-7"]       # per program ...
+method = "lsq5"
+
+[fixtures.F2]            # ... and per fixture (a fixture's settings win)
+method = "lsq6"
+lock = ["pz"]
 ```
-Top-level keys map onto ``CorrectConfig`` fields; tables onto nested dataclass fields.
+Top-level keys map onto ``CorrectConfig`` fields; tables onto nested dataclass fields;
+``programs`` / ``fixtures`` tables map ids onto ``MethodOverride``.
 """
 
 from __future__ import annotations
@@ -51,6 +64,28 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
         hint = options[0] if len(options) == 1 else hint
         if len(options) > 1:
             return value
+        origin = typing.get_origin(hint)
+    if origin is typing.Literal:
+        choices = typing.get_args(hint)
+        if value not in choices:
+            raise ConfigError(
+                f"{where}: {value!r} is not one of {', '.join(str(a) for a in choices)}"
+            )
+        return value
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        item = args[0] if args else Any
+        return tuple(_coerce(item, v, f"{where}[{i}]") for i, v in enumerate(value))
+    if origin is dict:
+        key_hint, value_hint = typing.get_args(hint)
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return {
+            _coerce(key_hint, k, where): _coerce(value_hint, v, f"{where}.{k}")
+            for k, v in value.items()
+        }
     if dataclasses.is_dataclass(hint) and isinstance(hint, type):
         if not isinstance(value, dict):
             raise ConfigError(f"{where}: expected a table, got {value!r}")

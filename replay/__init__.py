@@ -5,6 +5,7 @@ from __future__ import annotations
 from replay.errors import MissingColumnsError, ReplayError
 from replay.recording import (
     DEFAULT_RESIDUAL_SCALE,
+    REQUIRED_COLUMNS,
     RecordingSummary,
     default_blueprint,
     fixture_entity_path,
@@ -14,6 +15,7 @@ from replay.recording import (
 
 __all__ = [
     "DEFAULT_RESIDUAL_SCALE",
+    "REQUIRED_COLUMNS",
     "MissingColumnsError",
     "RecordingSummary",
     "ReplayError",

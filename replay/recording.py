@@ -12,12 +12,13 @@ TCP samples at their own ``log_time_ns``) and ``part`` (sequence = ``part_seq``)
 that has no ``start_ns`` is logged on ``part`` only. A part's subtree is cleared at the
 next part's index so that scrubbing shows one part at a time; the series keep history.
 
-Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_path`)::
+Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_path`; a
+part re-run under the same id, i.e. a later ``part_seq``, is ``{part}#2``, ``#3``, ...)::
 
     /world                                   ViewCoordinates RIGHT_HAND_Z_UP
     /world/fixtures/{fixture}/nominal        Transform3D T_W_O per part, TransformAxes3D
     /world/parts/{part}                      AnyValues: ids, status, method, calibration
-    /world/parts/{part}/nominal              Transform3D T_W_O ({O} of this part)
+    /world/parts/{part}/nominal              Transform3D T_W_O ({O} of this part), axes
     /world/parts/{part}/nominal/features/nominal    Points3D, workpiece coords
     /world/parts/{part}/nominal/features/measured   Points3D, {O}, inliers
     /world/parts/{part}/nominal/features/outliers   Points3D, {O}, rejected points
@@ -75,6 +76,7 @@ DEFAULT_RESIDUAL_SCALE: Final = 100.0
 
 _FIXTURE_AXIS_MM: Final = 60.0
 _ACTUAL_AXIS_MM: Final = 40.0
+_NOMINAL_AXIS_MM: Final = 25.0
 _EMPTY_ID: Final = "<empty>"
 _STATUS_OK: Final = "ok"
 
@@ -127,6 +129,7 @@ _PARTS_REQUIRED: Final = (
 )
 _FEATURES_REQUIRED: Final = (
     "part_id",
+    "part_seq",
     "feature_id",
     "nominal_x_mm",
     "nominal_y_mm",
@@ -142,6 +145,7 @@ _FEATURES_REQUIRED: Final = (
 )
 _PROGRAMS_REQUIRED: Final = (
     "part_id",
+    "part_seq",
     "index",
     "x_mm",
     "y_mm",
@@ -150,7 +154,27 @@ _PROGRAMS_REQUIRED: Final = (
     "nominal_y_mm",
     "nominal_z_mm",
 )
-_PATH_REQUIRED: Final = ("part_id", "log_time_ns", "x_mm", "y_mm", "z_mm", "deviation_mm")
+_PATH_REQUIRED: Final = (
+    "part_id",
+    "part_seq",
+    "log_time_ns",
+    "x_mm",
+    "y_mm",
+    "z_mm",
+    "deviation_mm",
+)
+# Optional parts columns shown in each part's AnyValues when present (e.g. from a store).
+_PART_EXTRA_INFO: Final = ("log", "source_file", "source_sha256", "source_part_seq")
+
+REQUIRED_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = MappingProxyType(
+    {
+        "parts": _PARTS_REQUIRED,
+        "features": _FEATURES_REQUIRED,
+        "programs": _PROGRAMS_REQUIRED,
+        "path": _PATH_REQUIRED,
+    }
+)
+"""The columns :func:`write_recording` reads from each table (read only these)."""
 
 # (entity, parts column, series name) for the per-part residual and pose series.
 _SERIES: Final = (
@@ -174,8 +198,9 @@ class RecordingSummary:
 
     ``rows`` counts the rows sent per entity path (static rows included), which is what
     a reader finds in the file's chunks for that entity. ``unmatched_rows`` counts rows of
-    ``features`` / ``programs`` / ``path`` whose ``part_id`` is not in ``parts``; they are
-    not shown.
+    ``features`` / ``programs`` / ``path`` whose ``part_seq`` is not in ``parts``; they are
+    not shown. ``part_entities`` maps each part's ``part_seq`` to its entity path (a part
+    re-run under the same id gets ``#2``, ``#3``, ... in order of ``part_seq``).
     """
 
     path: Path
@@ -188,6 +213,7 @@ class RecordingSummary:
     path_decimated: bool
     unmatched_rows: Mapping[str, int]
     size_bytes: int
+    part_entities: Mapping[int, str]
 
 
 def part_entity_path(part_id: str) -> str:
@@ -213,7 +239,11 @@ def default_blueprint() -> rrb.Blueprint:
             ),
             rrb.Vertical(
                 rrb.TextLogView(origin=STATUS, name="Part status"),
-                rrb.TextDocumentView(origin=NOTES, name="Notes"),
+                # One document per view: a view shows a single text document.
+                rrb.Tabs(
+                    rrb.TextDocumentView(origin=f"{NOTES}/replay", name="Notes"),
+                    rrb.TextDocumentView(origin=f"{NOTES}/lineage", name="Lineage"),
+                ),
             ),
             column_shares=[3, 2, 2],
         ),
@@ -244,7 +274,8 @@ def write_recording(
     parts, features, programs, path_samples
         Tables with (at least) the columns of ``correct.schema`` PARTS, FEATURES,
         PROGRAMS, PATH that the recording shows. Rows of the last three are matched to
-        parts by ``part_id``, which must therefore be unique in ``parts``.
+        parts by ``part_seq``, which must therefore be unique in ``parts``; ``part_id``
+        may repeat (a part re-run under the same serial number).
     lineage
         Provenance (posetrail version, config hash, source files, ...); stored as the
         recording property ``lineage`` and as the ``/notes/lineage`` document.
@@ -261,7 +292,7 @@ def write_recording(
     Raises
     ------
     ReplayError
-        Missing columns, duplicate ``part_id``, bad arguments, missing directory.
+        Missing columns, duplicate ``part_seq``, bad arguments, missing directory.
     """
     path = Path(path)
     if max_path_points_per_part is not None and max_path_points_per_part < 2:
@@ -315,6 +346,9 @@ def write_recording(
         path_decimated=shift.path_decimated,
         unmatched_rows=MappingProxyType(dict(shift.unmatched)),
         size_bytes=path.stat().st_size,
+        part_entities=MappingProxyType(
+            {int(q): e for q, e in zip(shift.seq.tolist(), shift.entity, strict=True)}
+        ),
     )
 
 
@@ -340,11 +374,12 @@ def _strings(table: pa.Table, name: str) -> list[str]:
     return ["" if v is None else str(v) for v in table.column(name).to_pylist()]
 
 
-def _codes(table: pa.Table, part_ids: pa.Array) -> I64:
-    """Row → index of its part in the (sorted) parts table; -1 when unknown."""
+def _codes(table: pa.Table, part_seqs: pa.Array) -> I64:
+    """Row → index of its part (by ``part_seq``) in the sorted parts table; -1 when unknown."""
     if table.num_rows == 0:
         return np.zeros(0, dtype=np.int64)
-    idx = pc.fill_null(pc.index_in(table.column("part_id"), value_set=part_ids), -1)
+    seq = pc.cast(table.column("part_seq"), pa.int64())
+    idx = pc.fill_null(pc.index_in(seq, value_set=part_seqs), -1)
     return np.asarray(idx.to_numpy(), dtype=np.int64)
 
 
@@ -414,6 +449,7 @@ class _Shift:
 
     n: int
     part_id: list[str]
+    label: list[str]  # part_id, or part_id#k for the k-th run of the same id
     entity: list[str]
     info: dict[str, list[str]]
     seq: I64
@@ -457,27 +493,25 @@ class _Shift:
         parts = parts.take(pc.sort_indices(parts, [("part_seq", "ascending")]))
         n = parts.num_rows
         part_id = _strings(parts, "part_id")
-        dupes = (
-            sorted({p for p in part_id if part_id.count(p) > 1}) if n != len(set(part_id)) else []
+        if parts.column("part_seq").null_count:
+            raise ReplayError("part_seq is null in parts; every part needs one")
+        seq_arr = np.asarray(
+            pc.cast(parts.column("part_seq"), pa.int64()).to_numpy(), dtype=np.int64
         )
-        if dupes:
+        if n and np.any(np.diff(seq_arr) == 0):
+            dupes = sorted(set(seq_arr[1:][np.diff(seq_arr) == 0].tolist()))
             raise ReplayError(
-                f"part_id not unique in parts: {', '.join(map(repr, dupes[:5]))}; "
-                "features, programs and path are matched to parts by part_id"
+                f"part_seq not unique in parts: {', '.join(map(str, dupes[:5]))}; "
+                "features, programs and path are matched to parts by part_seq"
             )
-        entity: list[str] = []
-        used: set[str] = set()
-        for pid, seq in zip(part_id, parts.column("part_seq").to_pylist(), strict=True):
-            name = part_entity_path(pid)
-            if name in used:  # only the empty-id placeholder can collide
-                name = part_entity_path(f"{pid or _EMPTY_ID}#{seq}")
-            used.add(name)
-            entity.append(name)
+        label, entity = _part_entities(part_id)
+        extra_info = {
+            name: _strings(parts, name) for name in _PART_EXTRA_INFO if name in parts.column_names
+        }
 
         start_col = parts.column("start_ns")
         has_t = np.asarray(pc.is_valid(start_col).to_numpy(zero_copy_only=False), dtype=np.bool_)
         start_ns = np.asarray(pc.fill_null(start_col, 0).to_numpy(), dtype=np.int64)
-        seq_arr = np.asarray(parts.column("part_seq").to_numpy(), dtype=np.int64)
         values = {name: _f64(parts, name) for _, name, _ in _SERIES}
 
         # T_W_O per part, and T_W_M = T_W_O · T_O_M where p_O = R · p_M + t (CONTRACT.md).
@@ -496,7 +530,7 @@ class _Shift:
         q_W_M = _quat_mul_wxyz(q_W_O, q_O_M)
         t_W_M = _quat_rotate_wxyz(q_W_O, t_O_M) + t_W_O
 
-        ids = pa.array(part_id, type=pa.string())
+        ids = pa.array(seq_arr, type=pa.int64())
         unmatched: dict[str, int] = {}
 
         f_codes = _codes(features, ids)
@@ -520,8 +554,9 @@ class _Shift:
         return _Shift(
             n=n,
             part_id=part_id,
+            label=label,
             entity=entity,
-            info={name: _strings(parts, name) for name in _PART_INFO},
+            info={name: _strings(parts, name) for name in _PART_INFO} | extra_info,
             seq=seq_arr,
             start_ns=start_ns,
             has_t=has_t,
@@ -554,6 +589,27 @@ class _Shift:
             path_decimated=len(kept) < path_total,
             unmatched=unmatched,
         )
+
+
+def _part_entities(part_ids: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Display label and entity path per part, in ``part_seq`` order: a re-run of an id
+    seen before gets ``#2``, ``#3``, ...; the suffix is bumped past any literal id it
+    would hit (and past the empty-id placeholder)."""
+    used: set[str] = set()
+    seen: dict[str, int] = {}
+    labels: list[str] = []
+    entities: list[str] = []
+    for pid in part_ids:
+        k = seen.get(pid, 0) + 1
+        seen[pid] = k
+        label = pid if k == 1 else f"{pid or _EMPTY_ID}#{k}"
+        while part_entity_path(label) in used:
+            k += 1
+            label = f"{pid or _EMPTY_ID}#{k}"
+        used.add(part_entity_path(label))
+        labels.append(label)
+        entities.append(part_entity_path(label))
+    return labels, entities
 
 
 def _decimate(groups: _Groups, n_parts: int, max_points: int | None) -> I64:
@@ -737,7 +793,7 @@ def _write_status(w: _Writer, s: _Shift) -> None:
     text = np.array(
         [
             f"{pid}: {st} [{me}]" + (f" — {re}" if re else "")
-            for pid, st, me, re in zip(s.part_id, status, method, reason, strict=True)
+            for pid, st, me, re in zip(s.label, status, method, reason, strict=True)
         ],
         dtype=object,
     )
@@ -797,6 +853,7 @@ def _write_part(w: _Writer, s: _Shift, i: int, residual_scale: float) -> None:
             rr.Transform3D(
                 translation=s.t_W_O[i], quaternion=rr.Quaternion(xyzw=_xyzw(s.q_W_O[i]))
             ),
+            rr.TransformAxes3D(_NOMINAL_AXIS_MM),
         )
         _write_features(w, s, i, f"{frame_O}/features", residual_scale)
     if s.W_M_ok[i]:

@@ -24,7 +24,7 @@ from replay import (
     part_entity_path,
     write_recording,
 )
-from tests.replay.builders import NASTY_ID, Tables, build_tables, part_row
+from tests.replay.builders import NASTY_ID, Tables, build_tables, feature_rows, part_row
 
 RERUN = Path(sys.executable).parent / "rerun"
 LINEAGE = {"posetrail_version": "0.1.0", "config_hash": "cfg0", "source_file": "shift.mcap"}
@@ -276,10 +276,37 @@ def test_input_errors(tmp_path: Path, tables: Tables) -> None:
             lineage={},
         )
     dup = pa.concat_tables([tables.parts, tables.parts.slice(0, 1)])
-    with pytest.raises(ReplayError, match="part_id not unique"):
+    with pytest.raises(ReplayError, match="part_seq not unique in parts: 1;"):
         write_recording(tmp_path / "x.rrd", **(tables.kwargs() | {"parts": dup}), lineage={})
     with pytest.raises(ReplayError, match="max_path_points_per_part must be >= 2"):
         _write(tmp_path, tables, max_path_points_per_part=1)
     with pytest.raises(ReplayError, match="output directory does not exist"):
         write_recording(tmp_path / "no" / "x.rrd", **tables.kwargs(), lineage={})
     assert list(tmp_path.iterdir()) == []  # nothing half-written
+
+
+def test_rerun_of_same_part_id_gets_distinct_entity(tmp_path: Path) -> None:
+    """A part re-run under the same serial number: matched by part_seq, shown as `#2`."""
+    t = build_tables()
+    again = part_row("P-1", 5, px_mm=3.0)
+    parts = pa.concat_tables([t.parts, pa.Table.from_pylist([again], schema=schema.PARTS)])
+    features = pa.concat_tables(
+        [t.features, pa.Table.from_pylist(feature_rows("P-1", 5)[:2], schema=schema.FEATURES)]
+    )
+    summary = write_recording(
+        tmp_path / "rerun.rrd",
+        **(t.kwargs() | {"parts": parts, "features": features}),
+        lineage=LINEAGE,
+    )
+    second = part_entity_path("P-1#2")
+    assert summary.part_entities[0] == P1
+    assert summary.part_entities[5] == second
+    batches = _batches(summary.path)
+    (labels,) = _column(batches[f"{second}/nominal/features/measured"], "Points3D:labels")
+    assert labels == ["hole 0", "hole 1"]  # its own two points, not P-1's four
+    (first_labels,) = _column(batches[f"{P1}/nominal/features/measured"], "Points3D:labels")
+    assert first_labels == ["hole 0", "hole 1", "hole 2"]
+    assert _column(batches[second], "part_seq") == [[5]]
+    text = [t for (t,) in _column(batches["/status"], "TextLog:text")]
+    assert text[-1].startswith("P-1#2: ok")
+    assert _rrd("verify", str(summary.path)).returncode == 0

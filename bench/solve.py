@@ -1,0 +1,184 @@
+"""Solver and path-deviation throughput on a 100,000-part shift.
+
+Synthetic shift shaped like the simulator's: a 500 × 300 × 50 mm workpiece, pose
+offsets within ±1.5° and ±2 mm, 5 µm probe noise; two-point parts for two_point and
+lsq5/2, five-point parts for the least-squares methods. The reference is SciPy's
+``Rotation.align_vectors`` (the same weighted Kabsch problem) called once per part in a
+Python loop, in the same run. Path deviation: point to polyline for TCP samples of
+16-waypoint programs (the simulator's), 1,600 samples per part. Each figure is the best
+of ``--repeat`` runs (the machine is shared).
+
+Run: .venv/bin/python bench/solve.py   (writes bench/RESULTS.md)
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench._machine import machine
+from bench.accuracy import record_part
+from correct.geometry import matrix_from_angles
+from correct.pipeline import _point_to_polyline
+from correct.solvers import lsq5, lsq6, lsq6_robust, lsq_constrained, two_point
+
+TARGETS = {"lsq6": 500_000.0, "two_point": 1_000_000.0, "path": 5_000_000.0, "ratio": 50.0}
+
+
+def _shift(rng: np.random.Generator, n: int, k: int) -> tuple[np.ndarray, ...]:
+    nominal = rng.uniform([-250, -150, 0], [250, 150, 50], size=(n, k, 3))
+    if k == 2:
+        nominal[:, 0, 1], nominal[:, 1, 1] = -120.0, 120.0  # a good pair
+    angles = np.deg2rad(rng.uniform(-1.5, 1.5, size=(3, n)))
+    r = matrix_from_angles(angles[0], angles[1], angles[2] if k > 2 else 0.0)
+    t = rng.uniform(-2.0, 2.0, size=(n, 3))
+    sigma = np.full((n, k), 0.005)
+    measured = np.einsum("nij,nkj->nki", r, nominal) + t[:, None, :]
+    measured += rng.normal(size=measured.shape) * 0.005
+    return nominal, measured, sigma
+
+
+def _best(fn: Callable[[], object], repeat: int) -> float:
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def _scipy_loop(nominal: np.ndarray, measured: np.ndarray, sigma: np.ndarray) -> None:
+    from scipy.spatial.transform import Rotation
+
+    w = 1.0 / sigma**2
+    for i in range(nominal.shape[0]):
+        cn = np.average(nominal[i], axis=0, weights=w[i])
+        cm = np.average(measured[i], axis=0, weights=w[i])
+        rot, _ = Rotation.align_vectors(measured[i] - cm, nominal[i] - cn, weights=w[i])
+        _ = cm - rot.apply(cn)
+
+
+def _path_case(rng: np.random.Generator, n_parts: int) -> tuple[np.ndarray, ...]:
+    n_wp, per = 16, 1600
+    wp_count = np.full(n_parts, n_wp, dtype=np.int64)
+    wp_offset = np.arange(n_parts, dtype=np.int64) * n_wp
+    steps = rng.uniform(-60.0, 60.0, size=(n_parts, n_wp, 3))
+    vertices = (np.cumsum(steps, axis=1) + np.array([900.0, 0.0, 400.0])).reshape(-1, 3)
+    part = np.repeat(np.arange(n_parts, dtype=np.int64), per)
+    seg = rng.integers(0, n_wp - 1, size=part.size)
+    frac = rng.uniform(0.0, 1.0, size=part.size)
+    a = vertices[wp_offset[part] + seg]
+    b = vertices[wp_offset[part] + seg + 1]
+    samples = a + (b - a) * frac[:, None] + rng.normal(size=(part.size, 3)) * 0.02
+    return samples, part, wp_offset, wp_count, vertices
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--parts", type=int, default=100_000)
+    parser.add_argument("--scipy-parts", type=int, default=5_000)
+    parser.add_argument("--path-parts", type=int, default=1_250)
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--no-write", action="store_true", help="print only")
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    n = args.parts
+    two = _shift(rng, n, 2)
+    five = _shift(rng, n, 5)
+    tenth = tuple(x[: n // 10] for x in five)
+    six = _shift(rng, n // 10, 6)
+    six[1][np.arange(n // 10), rng.integers(0, 6, n // 10)] += [0.0, 0.0, 1.0]  # outliers
+
+    cases: list[tuple[str, str, int, Callable[[], object]]] = [
+        ("two_point", "2", n, lambda: two_point(*two)),
+        ("lsq5", "2", n, lambda: lsq5(*two)),
+        ("lsq6", "5", n, lambda: lsq6(*five)),
+        ("lsq5", "5", n, lambda: lsq5(*five)),
+        ("z_rotation", "5", n, lambda: lsq_constrained(*five, lock=("A", "B"))),
+        ("translation", "5", n, lambda: lsq_constrained(*five, lock=("A", "C", "B"))),
+        ("lsq6 + lock pz", "5", n // 10, lambda: lsq_constrained(*tenth, lock=("pz",))),
+        ("lsq6_robust (1 outlier)", "6", n // 10, lambda: lsq6_robust(*six)),
+    ]
+    rates: dict[str, float] = {}
+    rows = []
+    for name, k, count, fn in cases:
+        rate = count / _best(fn, args.repeat)
+        rates.setdefault(name, rate)
+        rows.append(f"| {name} | {k} | {count:,} | {rate:,.0f} |")
+        print(rows[-1], flush=True)
+
+    m = args.scipy_parts
+    sub = tuple(x[:m] for x in five)
+    scipy_rate = m / _best(lambda: _scipy_loop(*sub), max(1, args.repeat // 2))
+    rows.append(
+        f"| scipy `Rotation.align_vectors`, per-part loop | 5 | {m:,} | {scipy_rate:,.0f} |"
+    )
+    print(rows[-1], flush=True)
+
+    path = _path_case(rng, args.path_parts)
+    n_samples = path[0].shape[0]
+    path_rate = n_samples / _best(
+        lambda: _point_to_polyline(*path, chunk=1 << 17), max(1, args.repeat // 2)
+    )
+    ratio = rates["lsq6"] / scipy_rate
+    checks = [
+        ("lsq6 parts/s", rates["lsq6"], TARGETS["lsq6"]),
+        ("lsq6 / per-part SciPy loop", ratio, TARGETS["ratio"]),
+        ("two_point parts/s", rates["two_point"], TARGETS["two_point"]),
+        ("path deviation TCP samples/s", path_rate, TARGETS["path"]),
+    ]
+    target_rows = [
+        f"| {label} | {value:,.0f} | ≥ {target:,.0f} | {'met' if value >= target else 'MISSED'} |"
+        for label, value, target in checks
+    ]
+    body = f"""### Solver speed (bench/solve.py)
+
+Machine: {machine()} ({platform.machine()}); best of {args.repeat} runs, seed {args.seed}.
+A {n:,}-part synthetic shift (500 × 300 × 50 mm part, ±1.5°, ±2 mm, 5 µm noise); each
+solver call returns offsets, quaternions, first-order sigmas, condition numbers,
+residuals and fit statistics for every part.
+
+| method | points | parts | parts/s |
+|---|---|---|---|
+{chr(10).join(rows)}
+
+Path deviation (point to polyline, 16-waypoint programs, {n_samples:,} TCP samples):
+{path_rate:,.0f} samples/s.
+
+| target | measured | target | |
+|---|---|---|---|
+{chr(10).join(target_rows)}
+
+Before this rework (commit b0baa2e, LAPACK SVD/eigh per part, np.stack-built
+matrices, same machine, measured once): lsq6 ≈ 47,000 parts/s, two_point ≈ 171,000
+parts/s, path deviation ≈ 2.0 M samples/s.
+
+What bounds these: every solver is vectorised numpy over the batch — per part there is
+no Python, no LAPACK call (Horn's quaternion by Newton on the characteristic quartic
+and an adjugate column, closed-form 3×3 / 2×2 inverses and eigenvalues) — so the cost is
+some hundreds of array passes, run over 8,192-part chunks that stay in cache (1.5–1.9×
+over one pass of 100k parts here). Residuals of every point (the (n, k, 3) arrays) are a
+large share of the lsq6 time. Path deviation is exact brute force over the 15 segments
+of each program: ~8 array passes over the sample × segment grid (products by batched
+matmul in homogeneous coordinates, argmin over segments, exact recompute for the
+winner); numpy's reductions over a short last axis (argmin over 15) and the temporaries
+bound it. A compiled kernel (one pass, early exit) or pruning by the TCP's monotone
+progress along the program would be the next step; neither is done here. Timings vary
+by ±30 % between runs on this shared 2-core machine."""
+    print(body)
+    if not args.no_write:
+        record_part("speed", body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
