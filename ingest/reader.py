@@ -13,7 +13,7 @@ import hashlib
 import os
 import struct
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
+import pyarrow.compute as pc
 from mcap.records import Channel, Schema
 
 from . import fastscan as fs
@@ -246,27 +247,36 @@ def _take_chunk(raw: RawLog, data: bytes, index: list[tuple[int, I64, I64]]) -> 
     raw.add_messages(np.frombuffer(data, dtype=np.uint8), channel, log_time, start, length)
 
 
-def scan(path: str | os.PathLike[str], on_chunk: Callable[[RawLog], None] | None = None) -> RawLog:
-    """Walk a file's records; keep every message, count what could not be read.
+def scan(path: str | os.PathLike[str]) -> RawLog:
+    """Walk a file's records; keep every message, count what could not be read."""
+    raw = RawLog()
+    for _ in walk(Path(path), raw):
+        pass
+    return raw
 
-    ``on_chunk`` is called after each chunk with the log so far; it may take messages out
-    of ``pending`` (those of channels already defined) to decode them as it goes.
+
+def walk(path: Path, raw: RawLog) -> Iterator[int]:
+    """Walk a file's records into ``raw``, yielding after each chunk its start time.
+
+    Between yields the caller may take messages out of ``raw.pending`` (those of channels
+    already defined) to decode them as it goes; at the end the rest is attached to the
+    channels (``raw.finish``).
     """
-    path = Path(path)
     try:
         mm, size = fs.open_map(path)
     except (OSError, ValueError) as exc:
         raise UnreadableLogError(str(path), f"cannot be read: {exc}") from exc
     if mm[: len(_MAGIC)] != _MAGIC:
         raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
-    raw = RawLog()
     pos = len(_MAGIC)
     chunk: bytes | None = None
+    chunk_start = 0
+    flushed: int | None = None
     index: list[tuple[int, I64, I64]] = []
     lost_reason: str | None = None  # while the MessageIndex records of a bad chunk follow
 
     def flush() -> None:
-        nonlocal chunk
+        nonlocal chunk, flushed
         if chunk is not None:
             try:
                 _take_chunk(raw, chunk, index)
@@ -274,8 +284,7 @@ def scan(path: str | os.PathLike[str], on_chunk: Callable[[RawLog], None] | None
                 raw.damaged = True
                 raw.problems.append(f"chunk records malformed: {exc}")
             chunk = None
-            if on_chunk is not None:
-                on_chunk(raw)
+            flushed = chunk_start
         index.clear()
 
     while True:
@@ -307,9 +316,13 @@ def scan(path: str | os.PathLike[str], on_chunk: Callable[[RawLog], None] | None
                 pos = end
                 continue
             flush()
+            if flushed is not None:
+                yield flushed
+                flushed = None
             lost_reason = None
             if op == fs.OP_CHUNK:
                 try:
+                    (chunk_start,) = struct.unpack_from("<Q", mm, body)
                     chunk = fs.decompress_chunk(mm, body, length)
                 except fs.ChunkError as exc:
                     raw.damaged = True
@@ -335,8 +348,9 @@ def scan(path: str | os.PathLike[str], on_chunk: Callable[[RawLog], None] | None
             raw.problems.append(f"malformed record (opcode 0x{op:02x}) at byte {pos}: {exc}")
         pos = end
     flush()
+    if flushed is not None:
+        yield flushed
     raw.finish()
-    return raw
 
 
 @dataclass
@@ -350,7 +364,6 @@ class _Account:
     lost: int = 0
     ignored: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
-    tables: list[pa.Table] = field(default_factory=list)
 
     @classmethod
     def for_channel(cls, raw: RawLog, channel: Channel) -> _Account:
@@ -362,21 +375,22 @@ class _Account:
     def schema_name(self) -> str:
         return self.schema.name if self.schema else ""
 
-    def feed(self, pieces: list[Piece]) -> None:
+    def feed(self, pieces: list[Piece]) -> pa.Table | None:
+        """Account for these messages; the decoded rows, if the channel has a role."""
         n = sum(p[1].size for p in pieces)
         if n == 0:
-            return
+            return None
         self.read += n
         if self.role is None or self.schema is None:
             self.ignored += n
             self.reasons[
                 "ignored: no contract schema" if self.schema else "ignored: no schema"
             ] += n
-            return
+            return None
         if not supported(self.channel.message_encoding):
             self.lost += n
             self.reasons[f"unsupported message encoding {self.channel.message_encoding!r}"] += n
-            return
+            return None
         got = decode_channel(
             self.role,
             self.channel.message_encoding,
@@ -385,47 +399,137 @@ class _Account:
             self.channel.topic,
             pieces,
         )
-        self.tables.append(got.table)
         self.lost += got.n_lost
         self.reasons.update(got.lost)
+        return got.table
 
 
-def read_log(path: str | os.PathLike[str]) -> IngestResult:
-    """Ingest one MCAP file into canonical tables plus its account."""
-    p = Path(path)
-    if not p.exists():
-        raise UnreadableLogError(str(p), "no such file")
-    if p.is_dir():
-        return _read_bag_dir(p)
-    size = p.stat().st_size
-    if size < len(_MAGIC):
-        raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
-    accounts: dict[int, _Account] = {}
+_HIGH_RATE = (Role.TCP_POSE, Role.JOINT_STATE)
 
-    def account(raw: RawLog, cid: int, pieces: list[Piece]) -> None:
-        acc = accounts.get(cid)
-        if acc is None:
-            acc = accounts[cid] = _Account.for_channel(raw, raw.channels[cid].channel)
-        acc.feed(pieces)
 
-    def on_chunk(raw: RawLog) -> None:
-        # Decode as we go, so that memory holds decoded columns, not every chunk's bytes.
-        for cid in [c for c in raw.pending if c in raw.channels]:
-            account(raw, cid, raw.pending.pop(cid))
+class LogReader:
+    """One log read as a sequence of segments, each cut just before a part's start.
 
-    raw = scan(p, on_chunk=on_chunk)
-    digest = sha256_of(p)
+    ``segments()`` yields canonical tables holding the rows of each segment (programs
+    and transforms included once, where they were logged: a consumer that needs the
+    latest program keeps those itself). With ``segment_rows`` set, a segment is closed
+    once that many high-rate rows (TCP poses, joint states) are waiting and a part has
+    started since the last cut, so memory holds one segment's columns, not the log's.
+    The cut time is never after the start time of the chunk just read: with chunks in
+    log-time order, as recorders write them, no row of a later chunk belongs before it.
+    After the last segment, ``report`` holds the account of the whole file.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, segment_rows: int | None = None) -> None:
+        p = Path(path)
+        if not p.exists():
+            raise UnreadableLogError(str(p), "no such file")
+        if not p.is_dir():
+            size = p.stat().st_size
+            if size < len(_MAGIC):
+                raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
+        self.path = p
+        self.segment_rows = segment_rows
+        self.report: FileReport | None = None
+        self.n_segments = 0
+        # Known before any segment, so that outputs can be keyed by it as they are written.
+        self.sha256 = sha256_of(p) if not p.is_dir() else _bag_digest(bag_files(p))
+
+    def segments(self) -> Iterator[dict[Role, pa.Table]]:
+        if self.path.is_dir():
+            whole = _read_bag_dir(self.path)
+            self.report = whole.report
+            self.n_segments = 1
+            yield whole.tables
+            return
+        accounts: dict[int, _Account] = {}
+        pending: dict[Role, list[pa.Table]] = {role: [] for role in Role}
+        semantic_lost: Counter[tuple[str, str]] = Counter()
+        raw = RawLog()
+
+        def account(cid: int, pieces: list[Piece]) -> None:
+            acc = accounts.get(cid)
+            if acc is None:
+                acc = accounts[cid] = _Account.for_channel(raw, raw.channels[cid].channel)
+            table = acc.feed(pieces)
+            if table is not None and acc.role is not None and table.num_rows:
+                pending[acc.role].append(table)
+
+        def emit(cut: int | None) -> dict[Role, pa.Table]:
+            out: dict[Role, pa.Table] = {}
+            for role in Role:
+                table = _concat_sorted(role, pending[role])
+                if cut is None:
+                    out[role], pending[role] = table, []
+                    continue
+                t = table.column("log_time_ns").to_numpy()
+                k = int(np.searchsorted(t, cut, side="left"))
+                out[role] = table.slice(0, k)
+                pending[role] = [table.slice(k)] if k < table.num_rows else []
+            out[Role.FEATURE], lost = check_features(out)
+            semantic_lost.update(lost)
+            self.n_segments += 1
+            return out
+
+        last_cut = -(2**63)
+        for chunk_start in walk(self.path, raw):
+            # Decode as we go, so that memory holds decoded columns, not chunk bytes.
+            for cid in [c for c in raw.pending if c in raw.channels]:
+                account(cid, raw.pending.pop(cid))
+            if self.segment_rows is None:
+                continue
+            waiting = sum(t.num_rows for role in _HIGH_RATE for t in pending[role])
+            if waiting < self.segment_rows:
+                continue
+            cut = _latest_start(pending[Role.PART_EVENT], last_cut, chunk_start)
+            if cut is not None:
+                last_cut = cut
+                yield emit(cut)
+        for cid, buf in raw.channels.items():
+            account(cid, buf.pieces)
+            buf.pieces = []
+        yield emit(None)
+        self.report = _file_report(self.path, self.sha256, raw, accounts, semantic_lost)
+
+    def read(self) -> IngestResult:
+        """All segments as one set of tables (the whole log in memory)."""
+        parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
+        for segment in self.segments():
+            for role, table in segment.items():
+                parts[role].append(table)
+        assert self.report is not None
+        tables = {role: _concat_sorted(role, chunks) for role, chunks in parts.items()}
+        return IngestResult(tables, self.report)
+
+
+def _latest_start(events: list[pa.Table], after: int, not_after: int) -> int | None:
+    """The log time of the latest part start in (after, not_after], if any."""
+    best: int | None = None
+    for table in events:
+        if table.num_rows == 0:
+            continue
+        t = table.column("log_time_ns").to_numpy()
+        is_start = pc.equal(table.column("event"), wk.EVENT_START).to_numpy(zero_copy_only=False)
+        ok = is_start & (t > after) & (t <= not_after)
+        if ok.any():
+            candidate = int(t[ok].max())
+            best = candidate if best is None else max(best, candidate)
+    return best
+
+
+def _file_report(
+    path: Path,
+    digest: str,
+    raw: RawLog,
+    accounts: dict[int, _Account],
+    semantic_lost: Counter[tuple[str, str]],
+) -> FileReport:
     topics: list[TopicStats] = []
-    parts: dict[Role, list[pa.Table]] = {role: [] for role in Role}
     for cid, buf in raw.channels.items():
-        account(raw, cid, buf.pieces)
-        buf.pieces = []
-        acc = accounts[cid]
+        acc = accounts.get(cid) or _Account.for_channel(raw, buf.channel)
         chunk_lost = {why: k for (c, why), k in raw.lost_in_chunks.items() if c == cid and k}
         acc.reasons.update(chunk_lost)
         n_chunk_lost = sum(chunk_lost.values())
-        if acc.role is not None:
-            parts[acc.role].extend(acc.tables)
         topics.append(
             TopicStats(
                 topic=acc.channel.topic,
@@ -443,7 +547,6 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
     known = set(raw.channels)
     for (cid, why), k in raw.lost_in_chunks.items():
         if cid not in known:
-            raw.orphans[cid] += 0
             topics.append(TopicStats(f"<channel {cid}>", "", "", None, k, 0, 0, k, ((why, k),)))
     for cid, k in raw.orphans.items():
         if k:
@@ -452,12 +555,10 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
                     f"<channel {cid}>", "", "", None, k, 0, 0, k, (("channel never defined", k),)
                 )
             )
-    tables = {role: _concat_sorted(role, chunks) for role, chunks in parts.items()}
-    tables[Role.FEATURE], semantic_lost = check_features(tables)
     if semantic_lost:
         topics = [_move_to_lost(t, semantic_lost) for t in topics]
-    report = FileReport(
-        source_file=str(p),
+    return FileReport(
+        source_file=str(path),
         source_sha256=digest,
         messages_read=sum(t.messages_read for t in topics),
         messages_decoded=sum(t.messages_decoded for t in topics),
@@ -466,11 +567,15 @@ def read_log(path: str | os.PathLike[str]) -> IngestResult:
         truncated=raw.truncated,
         damaged=raw.damaged,
         stopped_at_byte=raw.stopped_at_byte,
-        reader="stream",
+        reader="mmap",
         topics=tuple(topics),
         problems=tuple(raw.problems),
     )
-    return IngestResult(tables, report)
+
+
+def read_log(path: str | os.PathLike[str]) -> IngestResult:
+    """Ingest one MCAP file (or rosbag2 directory) into canonical tables plus its account."""
+    return LogReader(path).read()
 
 
 def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
@@ -521,6 +626,16 @@ def bag_files(directory: Path) -> list[Path]:
     return files
 
 
+def _bag_digest(files: list[Path], results: list[IngestResult] | None = None) -> str:
+    """A bag's identity: its one file's sha256, or the sha256 of its files' digests."""
+    digests = (
+        [r.report.source_sha256 for r in results] if results else [sha256_of(f) for f in files]
+    )
+    if len(digests) == 1:
+        return digests[0]
+    return hashlib.sha256("".join(digests).encode()).hexdigest()
+
+
 def _read_bag_dir(directory: Path) -> IngestResult:
     """A rosbag2 directory: its MCAP files read in order and accounted as one log."""
     results = [read_log(f) for f in bag_files(directory)]
@@ -530,7 +645,7 @@ def _read_bag_dir(directory: Path) -> IngestResult:
             only.tables, dataclasses.replace(only.report, source_file=str(directory))
         )
     tables = {role: _concat_sorted(role, [r.tables[role] for r in results]) for role in Role}
-    digest = hashlib.sha256("".join(r.report.source_sha256 for r in results).encode()).hexdigest()
+    digest = _bag_digest([Path(r.report.source_file) for r in results], results)
     reports = [r.report for r in results]
     stopped = [r.stopped_at_byte for r in reports if r.stopped_at_byte is not None]
     report = FileReport(

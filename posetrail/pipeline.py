@@ -10,11 +10,14 @@ from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from correct import CorrectConfig, CorrectResult, correct_log
+from correct import schema as out
 from correct.schema import Provenance, Status
-from ingest.reader import FileReport, read_log, report_tables
+from ingest.reader import FileReport, LogReader, read_log, report_tables
 from ingest.schema import Role
 from replay import write_recording
 
@@ -59,6 +62,44 @@ def _status_counts(parts: pa.Table) -> dict[str, int]:
     return counts
 
 
+# High-rate rows (TCP poses, joint states) a segment may gather before it is corrected
+# and written: about 30 minutes of a 250 Hz cell, ~60 MB of columns.
+SEGMENT_ROWS = 500_000
+# Executed samples per part kept for the recording (the full path stays in Parquet).
+DISPLAY_POINTS_PER_PART = 2_000
+_DISPLAY_COLUMNS = ("part_id", "part_seq", "log_time_ns", "x_mm", "y_mm", "z_mm", "deviation_mm")
+_DISPLAY_SCHEMA = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
+
+
+def _shift_seq(table: pa.Table, offset: int) -> pa.Table:
+    if offset == 0:
+        return table
+    i = table.schema.get_field_index("part_seq")
+    shifted = pc.add(table.column(i), pa.scalar(offset, pa.int64()))
+    return table.set_column(i, table.schema.field(i), shifted)
+
+
+def _decimate(path: pa.Table, per_part: int) -> pa.Table:
+    """At most ``per_part`` executed samples per part, first and last kept, evenly spaced."""
+    table = path.select(list(_DISPLAY_COLUMNS))
+    if table.num_rows == 0:
+        return table
+    seq = table.column("part_seq").to_numpy()
+    order = np.lexsort((table.column("log_time_ns").to_numpy(), seq))
+    seq = seq[order]
+    first = np.r_[0, np.flatnonzero(np.diff(seq)) + 1]
+    counts = np.diff(np.r_[first, seq.size])
+    rank = np.arange(seq.size) - np.repeat(first, counts)
+    n = np.repeat(counts, counts)
+    step = np.maximum(1, np.ceil(n / per_part)).astype(np.int64)
+    keep = (rank % step == 0) | (rank == n - 1)
+    return table.take(pa.array(order[keep]))
+
+
+def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
+    return pa.concat_tables(tables) if tables else schema.empty_table()
+
+
 def process_log(
     source: Path,
     out_dir: Path | str,
@@ -69,6 +110,7 @@ def process_log(
     run_key: str | None = None,
     skip_if_current: bool = False,
     extra_programs: pa.Table | ProgramFiles | None = None,
+    segment_rows: int | None = SEGMENT_ROWS,
 ) -> LogOutcome:
     """Ingest, correct and store one log as one commit; its recording goes with it.
 
@@ -77,55 +119,104 @@ def process_log(
     (an object downloaded from S3); ``run_key`` is what a batch compares to skip a log
     (default: the configuration hash); ``skip_if_current`` drops this result if a
     concurrent run committed the same log and key meanwhile.
+
+    The log is read in segments cut at part starts (``ingest.reader.LogReader``): each
+    is corrected with the programs and calibrations logged so far and its executed path
+    written at once, so memory holds one segment plus the per-part tables, whatever the
+    log's length. ``segment_rows=None`` reads the log whole.
     """
-    ingested = read_log(source)
-    report = ingested.report
+    reader = LogReader(source, segment_rows=segment_rows)
+    sha = reader.sha256
     chash = config_hash(config)
     name = source_file if source_file is not None else str(source)
-    provenance = Provenance(name, report.source_sha256, __version__, chash)
-    tables = ingested.tables
-    if extra_programs is not None:  # nominal programs from RAPID / KRL files (run --program)
-        tables, extra_programs = merge_programs(tables, extra_programs, provenance)
-    result = correct_log(tables, provenance, config)
+    provenance = Provenance(name, sha, __version__, chash)
     meta = {
         "posetrail_version": __version__,
         "config_hash": chash,
         "source_file": name,
-        "source_sha256": report.source_sha256,
+        "source_sha256": sha,
     }
     store = open_store(out_dir)
     rrd: Path | None = None
     with store.transaction(
-        report.source_sha256,
+        sha,
         metadata=meta,
         kind=KIND_RUN,
         config_hash=chash,
         run_key=run_key,
         skip_if_current=skip_if_current,
     ) as tx:
-        for dataset in DATASETS:
-            tx.add_table(dataset, getattr(result, dataset), parts=result.parts)
+        state: dict[Role, list[pa.Table]] = {Role.PROGRAM: [], Role.TRANSFORM: []}
+        kept: dict[str, list[pa.Table]] = {"parts": [], "features": [], "programs": []}
+        display: list[pa.Table] = []
+        resolved: list[pa.Table] = []
+        warnings: list[str] = []
+        seq0 = 0
+        for k, segment in enumerate(reader.segments()):
+            tables = dict(segment)
+            for role, seen in state.items():  # programs and calibrations stay in force
+                seen.append(segment[role])
+                tables[role] = pa.concat_tables(seen)
+            if extra_programs is not None:  # nominal programs from RAPID / KRL files
+                tables, got = merge_programs(tables, extra_programs, provenance)
+                resolved.append(got)
+            result = correct_log(tables, provenance, config)
+            parts = _shift_seq(result.parts, seq0)
+            for dataset, pieces in kept.items():
+                pieces.append(_shift_seq(getattr(result, dataset), seq0))
+            path = _shift_seq(result.path, seq0)
+            tx.add_table("path", path, parts=parts, piece=k)
+            if recording:
+                display.append(_decimate(path, DISPLAY_POINTS_PER_PART))
+            warnings.extend(result.warnings)
+            seq0 += parts.num_rows
+            del result, path, tables, segment
+        report = reader.report
+        assert report is not None
+        combined = CorrectResult(
+            parts=_concat(kept["parts"], out.PARTS),
+            features=_concat(kept["features"], out.FEATURES),
+            programs=_concat(kept["programs"], out.PROGRAMS),
+            path=_concat(display, _DISPLAY_SCHEMA) if recording else out.PATH.empty_table(),
+            warnings=tuple(warnings),
+        )
+        for dataset in ("parts", "features", "programs"):
+            tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
         files, topics = report_tables([report], __version__)
         tx.add_table("ingest", files)
         tx.add_table("ingest_topics", topics)
-        if extra_programs is not None:
-            tx.add_table(ROBOT_PROGRAMS_DATASET, extra_programs)
+        if resolved:
+            tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
         if recording:
             stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
-            rel = f"recordings/{stem}-{report.source_sha256[:12]}.rrd"
+            rel = f"recordings/{stem}-{sha[:12]}.rrd"
             scratch = tx.scratch_path(rel)
             write_recording(
                 scratch,
-                parts=result.parts,
-                features=result.features,
-                programs=result.programs,
-                path_samples=result.path,
+                parts=combined.parts,
+                features=combined.features,
+                programs=combined.programs,
+                path_samples=combined.path,
                 lineage={**meta, "configuration": json.dumps(_config_dict(config), sort_keys=True)},
-                recording_id=f"{report.source_sha256[:16]}-{chash}",
+                recording_id=f"{sha[:16]}-{chash}",
+                max_path_points_per_part=DISPLAY_POINTS_PER_PART,
             )
             tx.add_file(rel, scratch)
             rrd = store.local_path(rel) if store.local else None
-    return LogOutcome(source, report, result, rrd, _status_counts(result.parts))
+    return LogOutcome(source, report, combined, rrd, _status_counts(combined.parts))
+
+
+def _unique_rows(tables: list[pa.Table]) -> pa.Table:
+    """The resolved file programs of every segment, each row once, in first-seen order."""
+    table = pa.concat_tables(tables)
+    seen: set[str] = set()
+    keep = []
+    for i, row in enumerate(table.to_pylist()):
+        key = json.dumps(row, sort_keys=True, default=str)
+        if key not in seen:
+            seen.add(key)
+            keep.append(i)
+    return table.take(pa.array(keep, pa.int64()))
 
 
 def _config_dict(config: CorrectConfig) -> Any:

@@ -554,15 +554,20 @@ class Transaction:
         store._mkdirs(self.staging)
 
     # ------------------------------------------------------------------ staging
-    def add_table(self, dataset: str, table: pa.Table, *, parts: pa.Table | None = None) -> None:
+    def add_table(
+        self, dataset: str, table: pa.Table, *, parts: pa.Table | None = None, piece: int = 0
+    ) -> None:
         """Stage one dataset of the log; rows with ``part_seq`` go by their part's date
-        and fixture (from ``parts``), everything else by log alone."""
+        and fixture (from ``parts``), everything else by log alone. A dataset written in
+        several pieces (a long log, segment by segment) numbers them: ``part-<piece>``."""
         table = _with_metadata(table, self.metadata)
-        for rel, piece in _split(dataset, table, self.key, parts):
+        for rel, rows in _split(dataset, table, self.key, parts, f"part-{piece}.parquet"):
+            if piece and rows.num_rows == 0:
+                continue  # later pieces add files only where they have rows
             target = f"{self.staging}/{rel}"
             self.store._mkdirs(target.rpartition("/")[0])
             pq.write_table(
-                piece, self.store.path(target), filesystem=self.store.fs, compression="zstd"
+                rows, self.store.path(target), filesystem=self.store.fs, compression="zstd"
             )
             if self.store.local:
                 _fsync_file(self.store.local_path(target))
@@ -658,14 +663,14 @@ class Transaction:
 
 
 def _split(
-    dataset: str, table: pa.Table, key: str, parts: pa.Table | None
+    dataset: str, table: pa.Table, key: str, parts: pa.Table | None, file: str = PART_FILE
 ) -> list[tuple[str, pa.Table]]:
     """(path relative to the root, rows) for each partition of one log's dataset."""
     if parts is None or "part_seq" not in table.column_names:
-        return [(f"{dataset}/{LOG_KEY}={key}/{PART_FILE}", table)]
+        return [(f"{dataset}/{LOG_KEY}={key}/{file}", table)]
 
     def rel(label: str) -> str:
-        return f"{dataset}/{label}/{LOG_KEY}={key}/{PART_FILE}"
+        return f"{dataset}/{label}/{LOG_KEY}={key}/{file}"
 
     unknown = f"{DATE_KEY}={UNKNOWN}/{FIXTURE_KEY}={UNKNOWN}"
     if table.num_rows == 0:  # keeps the schema in the store even for an empty log
