@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import mmap
 import os
 import struct
 from collections import Counter
@@ -255,6 +256,15 @@ def scan(path: str | os.PathLike[str]) -> RawLog:
     return raw
 
 
+def _release(mm: mmap.mmap, start: int, stop: int) -> None:
+    """Drop the mapped pages already read: file pages would otherwise count as resident
+    memory for as long as the file is mapped, so RSS would grow with the log."""
+    start -= start % mmap.PAGESIZE
+    stop -= stop % mmap.PAGESIZE
+    if stop > start and hasattr(mmap, "MADV_DONTNEED"):
+        mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
+
+
 def walk(path: Path, raw: RawLog) -> Iterator[int]:
     """Walk a file's records into ``raw``, yielding after each chunk its start time.
 
@@ -272,6 +282,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
     chunk: bytes | None = None
     chunk_start = 0
     flushed: int | None = None
+    released = 0
     index: list[tuple[int, I64, I64]] = []
     lost_reason: str | None = None  # while the MessageIndex records of a bad chunk follow
 
@@ -317,6 +328,8 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
                 continue
             flush()
             if flushed is not None:
+                _release(mm, released, pos)
+                released = pos - pos % mmap.PAGESIZE
                 yield flushed
                 flushed = None
             lost_reason = None

@@ -17,7 +17,7 @@ import pyarrow.compute as pc
 from correct import CorrectConfig, CorrectResult, correct_log
 from correct import schema as out
 from correct.schema import Provenance, Status
-from ingest.reader import FileReport, LogReader, read_log, report_tables
+from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
 from replay import write_recording
 
@@ -66,7 +66,7 @@ def _status_counts(parts: pa.Table) -> dict[str, int]:
 # and written: about 30 minutes of a 250 Hz cell, ~60 MB of columns.
 SEGMENT_ROWS = 500_000
 # Executed samples per part kept for the recording (the full path stays in Parquet).
-DISPLAY_POINTS_PER_PART = 2_000
+DISPLAY_POINTS_PER_PART = 300
 _DISPLAY_COLUMNS = ("part_id", "part_seq", "log_time_ns", "x_mm", "y_mm", "z_mm", "deviation_mm")
 _DISPLAY_SCHEMA = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
 
@@ -223,19 +223,23 @@ def _config_dict(config: CorrectConfig) -> Any:
     return json.loads(json.dumps(asdict(config), default=str))
 
 
-def ingest_only(source: Path, out_dir: Path | str | os.PathLike[str]) -> FileReport:
+def ingest_only(
+    source: Path, out_dir: Path | str | os.PathLike[str], *, segment_rows: int | None = SEGMENT_ROWS
+) -> FileReport:
     """Write the canonical tables and the ingest account alone (``posetrail ingest``),
-    as one commit of kind ``ingest``."""
-    ingested = read_log(source)
-    report = ingested.report
+    as one commit of kind ``ingest``, segment by segment."""
+    reader = LogReader(source, segment_rows=segment_rows)
     meta = {
         "posetrail_version": __version__,
         "source_file": str(source),
-        "source_sha256": report.source_sha256,
+        "source_sha256": reader.sha256,
     }
-    with open_store(out_dir).transaction(report.source_sha256, metadata=meta, kind="ingest") as tx:
-        for role in Role:
-            tx.add_table(f"canonical_{role.value}", ingested.tables[role])
+    with open_store(out_dir).transaction(reader.sha256, metadata=meta, kind="ingest") as tx:
+        for k, segment in enumerate(reader.segments()):
+            for role in Role:
+                tx.add_table(f"canonical_{role.value}", segment[role], piece=k)
+        report = reader.report
+        assert report is not None
         files, topics = report_tables([report], __version__)
         tx.add_table("ingest", files)
         tx.add_table("ingest_topics", topics)
