@@ -69,44 +69,53 @@ def _quat(r: dict[str, Any]) -> dict[str, float]:
     return {"x": r["qx"], "y": r["qy"], "z": r["qz"], "w": r["qw"]}
 
 
+_EVENT_KEYS = ("part_id", "job_id", "program_id", "fixture_id", "event")
+
+
+def _posetrail_body(role: Role, rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The fields of posetrail's own messages, the same in every encoding (time aside)."""
+    r0 = rows[0]
+    if role is Role.PART_EVENT:
+        return {k: r0[k] for k in _EVENT_KEYS}
+    if role is Role.FEATURE:
+        return {
+            "part_id": r0["part_id"],
+            "feature_id": r0["feature_id"],
+            "nominal": _xyz(r0, "nominal_", role),
+            "measured": _xyz(r0, "measured_", role),
+            "sigma_mm": r0["sigma_mm"],
+            "sensor_id": r0["sensor_id"],
+        }
+    if role is Role.PROGRAM:
+        return {
+            "program_id": r0["program_id"],
+            "waypoints": [
+                {
+                    "index": r["index"],
+                    "pose": {"position": _xyz(r, "", role), "orientation": _quat(r)},
+                    "motion": r["motion"],
+                    "speed_mm_s": r["speed_mm_s"],
+                    "laser_power_w": r["laser_power_w"],
+                }
+                for r in rows
+            ],
+        }
+    return None
+
+
+def _or_zero(value: float | None) -> float:
+    return 0.0 if value is None else value
+
+
 def _foxglove_dict(role: Role, msg: dict[str, Any]) -> list[dict[str, Any]]:
     """JSON-shaped dicts (Foxglove form) for one grouped message; a transform group → many."""
     rows = msg["_rows"]
     r0 = rows[0]
     sec, nsec = _sec_nsec(msg["_stamp"])
     ts = {"sec": sec, "nsec": nsec}
-    if role is Role.PART_EVENT:
-        keys = ("part_id", "job_id", "program_id", "fixture_id", "event")
-        return [{"timestamp": ts, **{k: r0[k] for k in keys}}]
-    if role is Role.FEATURE:
-        return [
-            {
-                "timestamp": ts,
-                "part_id": r0["part_id"],
-                "feature_id": r0["feature_id"],
-                "nominal": _xyz(r0, "nominal_", role),
-                "measured": _xyz(r0, "measured_", role),
-                "sigma_mm": r0["sigma_mm"],
-                "sensor_id": r0["sensor_id"],
-            }
-        ]
-    if role is Role.PROGRAM:
-        return [
-            {
-                "timestamp": ts,
-                "program_id": r0["program_id"],
-                "waypoints": [
-                    {
-                        "index": r["index"],
-                        "pose": {"position": _xyz(r, "", role), "orientation": _quat(r)},
-                        "motion": r["motion"],
-                        "speed_mm_s": r["speed_mm_s"],
-                        "laser_power_w": r["laser_power_w"],
-                    }
-                    for r in rows
-                ],
-            }
-        ]
+    body = _posetrail_body(role, rows)
+    if body is not None:
+        return [{"timestamp": ts, **body}]
     if role is Role.TCP_POSE:
         pose = {"position": _xyz(r0, "", role), "orientation": _quat(r0)}
         return [{"timestamp": ts, "frame_id": r0["frame_id"], "pose": pose}]
@@ -128,8 +137,8 @@ def _foxglove_dict(role: Role, msg: dict[str, Any]) -> list[dict[str, Any]]:
         {
             "name": r["joint"],
             "position": r["position"],
-            "velocity": r["velocity"] if r["velocity"] is not None else 0.0,
-            "effort": r["effort"] if r["effort"] is not None else 0.0,
+            "velocity": _or_zero(r["velocity"]),
+            "effort": _or_zero(r["effort"]),
         }
         for r in rows
     ]
@@ -141,34 +150,9 @@ def _ros2_dict(role: Role, msg: dict[str, Any]) -> dict[str, Any]:
     r0 = rows[0]
     sec, nsec = _sec_nsec(msg["_stamp"])
     stamp = {"sec": sec, "nanosec": nsec}
-    if role is Role.PART_EVENT:
-        keys = ("part_id", "job_id", "program_id", "fixture_id", "event")
-        return {"stamp": stamp, **{k: r0[k] for k in keys}}
-    if role is Role.FEATURE:
-        return {
-            "stamp": stamp,
-            "part_id": r0["part_id"],
-            "feature_id": r0["feature_id"],
-            "nominal": _xyz(r0, "nominal_", role),
-            "measured": _xyz(r0, "measured_", role),
-            "sigma_mm": r0["sigma_mm"],
-            "sensor_id": r0["sensor_id"],
-        }
-    if role is Role.PROGRAM:
-        return {
-            "stamp": stamp,
-            "program_id": r0["program_id"],
-            "waypoints": [
-                {
-                    "index": r["index"],
-                    "pose": {"position": _xyz(r, "", role), "orientation": _quat(r)},
-                    "motion": r["motion"],
-                    "speed_mm_s": r["speed_mm_s"],
-                    "laser_power_w": r["laser_power_w"],
-                }
-                for r in rows
-            ],
-        }
+    body = _posetrail_body(role, rows)
+    if body is not None:
+        return {"stamp": stamp, **body}
     if role is Role.TCP_POSE:
         return {
             "header": {"stamp": stamp, "frame_id": r0["frame_id"]},
@@ -190,8 +174,8 @@ def _ros2_dict(role: Role, msg: dict[str, Any]) -> dict[str, Any]:
         "header": {"stamp": stamp, "frame_id": ""},
         "name": [r["joint"] for r in rows],
         "position": [r["position"] for r in rows],
-        "velocity": [r["velocity"] if r["velocity"] is not None else 0.0 for r in rows],
-        "effort": [r["effort"] if r["effort"] is not None else 0.0 for r in rows],
+        "velocity": [_or_zero(r["velocity"]) for r in rows],
+        "effort": [_or_zero(r["effort"]) for r in rows],
     }
 
 
