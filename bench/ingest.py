@@ -135,21 +135,41 @@ def rerun_convert(path: Path, out: Path) -> None:
     )
 
 
-def peak_rss(hours: float, root: Path) -> tuple[int, float]:
-    """Peak RSS (MiB, the child's VmHWM) of ingesting a simulated shift of that many hours."""
-    code = f"""
+def peak_rss(hours: float, root: Path) -> tuple[int, float, float]:
+    """Peak RSS (MiB, a fresh child's VmHWM) of streaming ingest and of a whole run
+    (ingest, correct, Parquet, recording) of a simulated shift of that many hours."""
+    repo = str(Path(__file__).resolve().parents[1])
+    log = str(root / f"shift-{hours}h.mcap")
+    # VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (large) parent.
+    tail = 'print(n, [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1])'
+    ingest = f"""
 import sys
-sys.path.insert(0, {str(Path(__file__).resolve().parents[1])!r})
-from ingest.reader import read_log
-r = read_log({str(root / f"shift-{hours}h.mcap")!r}).report
-# VmHWM, not ru_maxrss: Linux carries ru_maxrss over exec from the (large) parent.
-hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM")][0].split()[1]
-print(r.messages_read, hwm)
+sys.path.insert(0, {repo!r})
+from ingest.reader import LogReader
+from posetrail.pipeline import SEGMENT_ROWS
+reader = LogReader({log!r}, segment_rows=SEGMENT_ROWS)
+for _ in reader.segments():
+    pass
+n = reader.report.messages_read
+{tail}
 """
-    out = subprocess.run(
-        [sys.executable, "-c", code], check=True, capture_output=True, text=True
-    ).stdout.split()
-    return int(out[0]), int(out[1]) / 1024
+    run = f"""
+import sys, tempfile
+from pathlib import Path
+sys.path.insert(0, {repo!r})
+from correct import CorrectConfig
+from posetrail.pipeline import process_log
+with tempfile.TemporaryDirectory() as out:
+    n = process_log(Path({log!r}), out, CorrectConfig()).report.messages_read
+{tail}
+"""
+    results = []
+    for code in (ingest, run):
+        out = subprocess.run(
+            [sys.executable, "-c", code], check=True, capture_output=True, text=True
+        ).stdout.split()
+        results.append((int(out[0]), int(out[1]) / 1024))
+    return results[0][0], results[0][1], results[1][1]
 
 
 def write_shift(hours: float, root: Path) -> None:
@@ -202,9 +222,12 @@ def main() -> int:
         if not args.no_rss:
             for hours in args.rss_hours:
                 write_shift(hours, root)
-                msgs, mib = peak_rss(hours, root)
+                msgs, ingest_mib, run_mib = peak_rss(hours, root)
                 size = (root / f"shift-{hours}h.mcap").stat().st_size / 2**20
-                rss_rows.append(f"| {hours:g} h | {msgs} | {size:.0f} MiB | {mib:.0f} MiB |")
+                rss_rows.append(
+                    f"| {hours:g} h | {msgs} | {size:.0f} MiB | {ingest_mib:.0f} MiB |"
+                    f" {run_mib:.0f} MiB |"
+                )
                 print(rss_rows[-1], flush=True)
     body = [
         f"Machine: {machine()}.",
@@ -220,10 +243,12 @@ def main() -> int:
     if rss_rows:
         body += [
             "",
-            "Peak RSS of ingesting a simulated shift (TCP 250 Hz, joints 100 Hz, ros2):",
+            "Peak RSS (VmHWM of a fresh process) on a simulated shift (TCP 250 Hz, joints",
+            "100 Hz, ros2): streaming ingest (`LogReader` segments of 500k high-rate rows), and",
+            "a whole `process_log` (ingest, correct, Parquet commit, recording).",
             "",
-            "| shift | messages | file | peak RSS |",
-            "|---|---|---|---|",
+            "| shift | messages | file | ingest peak RSS | run peak RSS |",
+            "|---|---|---|---|---|",
             *rss_rows,
         ]
     record("Ingest throughput (bench/ingest.py)", "\n".join(body))
