@@ -26,8 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench._machine import machine
 from bench.accuracy import record_part
+from correct import path_deviation
 from correct.geometry import matrix_from_angles
-from correct.pipeline import _point_to_polyline
 from correct.solvers import lsq5, lsq6, lsq6_robust, lsq_constrained, two_point
 
 TARGETS = {"lsq6": 500_000.0, "two_point": 1_000_000.0, "path": 5_000_000.0, "ratio": 50.0}
@@ -78,7 +78,7 @@ def _path_case(rng: np.random.Generator, n_parts: int) -> tuple[np.ndarray, ...]
     a = vertices[wp_offset[part] + seg]
     b = vertices[wp_offset[part] + seg + 1]
     samples = a + (b - a) * frac[:, None] + rng.normal(size=(part.size, 3)) * 0.02
-    return samples, part, wp_offset, wp_count, vertices
+    return samples, part, vertices, wp_count
 
 
 def main() -> int:
@@ -124,10 +124,10 @@ def main() -> int:
     )
     print(rows[-1], flush=True)
 
-    path = _path_case(rng, args.path_parts)
-    n_samples = path[0].shape[0]
+    samples, part, vertices, wp_count = _path_case(rng, args.path_parts)
+    n_samples = samples.shape[0]
     path_rate = n_samples / _best(
-        lambda: _point_to_polyline(*path, chunk=1 << 17), max(1, args.repeat // 2)
+        lambda: path_deviation(samples, part, vertices, wp_count), max(1, args.repeat // 2)
     )
     ratio = rates["lsq6"] / scipy_rate
     checks = [
@@ -160,20 +160,30 @@ Path deviation (point to polyline, 16-waypoint programs, {n_samples:,} TCP sampl
 
 Before this rework (commit b0baa2e, LAPACK SVD/eigh per part, np.stack-built
 matrices, same machine, measured once): lsq6 ≈ 47,000 parts/s, two_point ≈ 171,000
-parts/s, path deviation ≈ 2.0 M samples/s.
+parts/s, path deviation ≈ 2.0 M samples/s. Before the path and Newton rework below
+(commit b808315, same machine and session, best of 3 runs): lsq6 569,000 parts/s,
+two_point 1,136,000 parts/s, path deviation 4.0 M samples/s.
 
 What bounds these: every solver is vectorised numpy over the batch — per part there is
 no Python, no LAPACK call (Horn's quaternion by Newton on the characteristic quartic
 and an adjugate column, closed-form 3×3 / 2×2 inverses and eigenvalues) — so the cost is
 some hundreds of array passes, run over 8,192-part chunks that stay in cache (1.5–1.9×
-over one pass of 100k parts here). Residuals of every point (the (n, k, 3) arrays) are a
-large share of the lsq6 time. Path deviation is exact brute force over the 15 segments
-of each program: ~8 array passes over the sample × segment grid (products by batched
-matmul in homogeneous coordinates, argmin over segments, exact recompute for the
-winner); numpy's reductions over a short last axis (argmin over 15) and the temporaries
-bound it. A compiled kernel (one pass, early exit) or pruning by the TCP's monotone
-progress along the program would be the next step; neither is done here. Timings vary
-by ±30 % between runs on this shared 2-core machine."""
+over one pass of 100k parts here); each chunk's results are copied into the full-size
+arrays while still in cache. Newton stops per part at the rounding floor (a handful of
+parts per chunk used to alternate between two neighbouring doubles and hold the whole
+chunk for all 60 iterations; now 3–4). Residuals of every point (the (n, k, 3) arrays)
+are a large share of the lsq6 time. Path deviation (`correct.path_deviation`) is exact
+brute force over the 15 segments of each program, without an argmin over a short axis:
+one batched matmul per part gives the squared distances to every vertex and segment
+midpoint and the position along every segment; three array passes turn them into an
+upper bound per segment that is exact where the sample projects inside it, the vertices
+fold into the segments they end, and one integer min-reduction over the floats' bits
+(segment number in the low mantissa bits) yields minimum and nearest segment at once;
+the distance to that segment is then recomputed directly. About ten passes over the
+sample × segment grid remain, memory-bandwidth bound (the matmul's output writes are
+the largest share); pruning by the TCP's monotone progress would not help this
+benchmark, whose samples fall on random segments.
+Timings vary by ±30 % between runs on this shared 2-core machine."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

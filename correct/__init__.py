@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from correct.errors import ConfigError, CorrectError, InputShapeError, TableSchemaError
+from correct.path import PathDeviation, path_deviation
 from correct.pipeline import CorrectConfig, CorrectResult, MethodOverride, Tolerances, correct_log
 from correct.schema import Method, Provenance, Status
 from correct.solvers import (
@@ -23,6 +24,7 @@ __all__ = [
     "InputShapeError",
     "Method",
     "MethodOverride",
+    "PathDeviation",
     "PoseFit",
     "Provenance",
     "Status",
@@ -33,6 +35,7 @@ __all__ = [
     "lsq6",
     "lsq6_robust",
     "lsq_constrained",
+    "path_deviation",
     "robust",
     "two_point",
 ]

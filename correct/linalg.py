@@ -26,8 +26,11 @@ __all__ = [
 F64 = npt.NDArray[np.float64]
 Bool = npt.NDArray[np.bool_]
 
-# Newton on the characteristic quartic stops at this relative step.
+# Newton on the characteristic quartic stops at this relative step, or where the steps
+# no longer shrink once below _NEWTON_FLOOR (the rounding floor: a few parts of a batch
+# otherwise alternate between two neighbouring doubles until _NEWTON_MAX).
 _NEWTON_RTOL = 1e-15
+_NEWTON_FLOOR = 1e-13
 _NEWTON_MAX = 60
 
 
@@ -160,14 +163,23 @@ def horn_quaternion(s: F64, e0: F64) -> F64:
     c1 = -8.0 * det_s
     c0 = _det4_sym(n00, n01, n02, n03, n11, n12, n13, n22, n23, n33)
     lam = e0.astype(np.float64, copy=True)
+    prev = np.full_like(lam, np.inf)
+    done = np.zeros(lam.shape, dtype=bool)
     for _ in range(_NEWTON_MAX):
         l2 = lam * lam
         p = (l2 + c2) * l2 + c1 * lam + c0
         dp = (4.0 * l2 + 2.0 * c2) * lam + c1
         step = np.where(dp > 0.0, p / np.where(dp > 0.0, dp, 1.0), 0.0)
+        step[done] = 0.0
         lam -= step
-        if np.all(np.abs(step) <= _NEWTON_RTOL * np.abs(lam)):
+        size = np.abs(step)
+        scale = np.abs(lam)
+        # Converged, or at the rounding floor (in exact arithmetic the steps from above
+        # the root shrink monotonically); such a part is left where it is.
+        done |= (size <= _NEWTON_RTOL * scale) | ((size >= prev) & (size <= _NEWTON_FLOOR * scale))
+        if np.all(done):
             break
+        prev = size
     m = (n00 - lam, n01, n02, n03, n11 - lam, n12, n13, n22 - lam, n23, n33 - lam)
     # Column 0 of adj(N - λI) is c·v_0·v, so |adj_00| / |column| = |v_0| = |w|: it is
     # accurate whenever the rotation is not near 180° (|w| >= 1/2: angle <= 120°),

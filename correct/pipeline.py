@@ -63,6 +63,7 @@ import pyarrow.compute as pc
 from correct import schema as out
 from correct.errors import ConfigError, TableSchemaError
 from correct.geometry import apply, matrix_to_quat, quat_multiply, quat_normalize, quat_to_matrix
+from correct.path import DEFAULT_CHUNK_ELEMENTS, path_deviation
 from correct.schema import Method, Provenance, Status
 from correct.solvers import (
     PARAMS,
@@ -194,7 +195,7 @@ class CorrectConfig:
     max_small_angle_deg: float = 10.0
     max_condition: float = 1e6
     collinear_fallback: bool = False
-    path_chunk_elements: int = 1 << 17
+    path_chunk_elements: int = DEFAULT_CHUNK_ELEMENTS
 
     def __post_init__(self) -> None:
         _check_method("", self.method, self.lock)
@@ -663,91 +664,6 @@ def _solve(
     return sol
 
 
-def _point_to_polyline(
-    samples: F64, part_of_sample: I64, wp_offset: I64, wp_count: I64, vertices: F64, chunk: int
-) -> tuple[F64, I64]:
-    """Distance of each sample to its part's polyline and the nearest segment index.
-
-    Exact brute force over the part's segments, organised per part: the samples of a
-    part share its segments, so a batch of parts with the same waypoint count is
-    padded to ``(parts, samples, 3)`` and the products ``p·a`` and ``p·(b - a)`` with
-    every segment ``[a, b]`` are batched matrix products — no per-sample gather of
-    segment data. Coordinates are taken relative to the part's first waypoint, the
-    squared distance to each segment is expanded (``|p-a|² - 2 t (p-a)·ab + t²|ab|²``,
-    ``t`` clamped to [0, 1]) to pick the nearest segment, and the distance to that one
-    is then recomputed directly, so cancellation in the expansion cannot leak into the
-    result. A batch holds at most ``chunk`` sample × segment pairs (parts are sorted by
-    sample count so that padding stays small).
-    """
-    n_samples = samples.shape[0]
-    dist = np.full(n_samples, np.nan)
-    seg = np.full(n_samples, -1, dtype=np.int64)
-    if vertices.shape[0] == 0 or n_samples == 0:
-        return dist, seg
-    # Segment i starts at vertex i and ends at vertex i + 1 (a single waypoint: a point).
-    last = np.zeros(vertices.shape[0], dtype=bool)
-    last[(wp_offset + wp_count - 1)[wp_count > 0]] = True
-    nxt = np.where(last, np.arange(vertices.shape[0]), np.arange(vertices.shape[0]) + 1)
-    ab = vertices[nxt] - vertices
-    len2 = np.sum(ab * ab, axis=1)
-    inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
-
-    order = np.argsort(part_of_sample, kind="stable")
-    s_count = np.bincount(part_of_sample, minlength=wp_count.size).astype(np.int64)
-    s_start = np.cumsum(s_count) - s_count
-    todo = (s_count > 0) & (wp_count > 0)
-    for count in np.unique(wp_count[todo]).tolist():
-        n_seg = max(count - 1, 1)
-        parts = np.flatnonzero(todo & (wp_count == count))
-        parts = parts[np.argsort(s_count[parts], kind="stable")]
-        c = s_count[parts]
-        lo = 0
-        while lo < parts.size:
-            # Largest hi with (hi - lo) · c[hi - 1] · n_seg <= chunk (at least one part).
-            cost = (np.arange(1, parts.size - lo + 1) * c[lo:] * n_seg).astype(np.int64)
-            hi = lo + max(int(np.searchsorted(cost, chunk, side="right")), 1)
-            p_ids = parts[lo:hi]
-            m = int(c[hi - 1])
-            cols = np.arange(m)
-            valid = cols[None, :] < s_count[p_ids][:, None]
-            idx = s_start[p_ids][:, None] + np.where(valid, cols[None, :], 0)
-            rows = order[idx]  # (np, m) sample rows, padded with the part's first
-            origin = vertices[wp_offset[p_ids]]
-            pts = np.empty((p_ids.size, m, 4))
-            pts[:, :, :3] = samples[rows] - origin[:, None, :]
-            pts[:, :, 3] = 1.0
-            seg_ids = wp_offset[p_ids][:, None] + np.arange(n_seg)[None, :]
-            a = vertices[seg_ids] - origin[:, None, :]
-            d = ab[seg_ids]
-            # One product gives, per sample and segment, |a|² - 2 p·a (the squared
-            # distance to a, up to |p|²) and (p - a)·ab: homogeneous coordinates.
-            mat = np.empty((2, p_ids.size, 4, n_seg))
-            mat[0, :, :3] = -2.0 * np.swapaxes(a, 1, 2)
-            mat[0, :, 3] = np.einsum("psi,psi->ps", a, a)
-            mat[1, :, :3] = np.swapaxes(d, 1, 2)
-            mat[1, :, 3] = -np.einsum("psi,psi->ps", a, d)
-            d2 = pts @ mat[0]
-            num = pts @ mat[1]
-            t = num * inv_len2[seg_ids][:, None, :]
-            np.clip(t, 0.0, 1.0, out=t)
-            # |p - a - t ab|² - |p|² = (|a|² - 2 p·a) + t (t |ab|² - 2 (p - a)·ab)
-            w = t * len2[seg_ids][:, None, :]
-            w -= 2.0 * num
-            w *= t
-            d2 += w
-            best = np.argmin(d2, axis=2)
-            r = rows[valid]
-            b = best[valid]
-            first = seg_ids[:, 0][:, None].repeat(m, axis=1)[valid] + b
-            diff = samples[r] - vertices[first]
-            tt = np.clip(np.sum(diff * ab[first], axis=1) * inv_len2[first], 0.0, 1.0)
-            diff -= tt[:, None] * ab[first]
-            dist[r] = np.sqrt(np.sum(diff * diff, axis=1))
-            seg[r] = b
-            lo = hi
-    return dist, seg
-
-
 def correct_log(
     tables: Mapping[Role, pa.Table],
     provenance: Provenance,
@@ -859,7 +775,6 @@ def correct_log(
     wp_part, wp_within = _segments_of(wp_count[corrected])
     wp_part = corrected[wp_part]
     wp_rows = pr_order[msg_first[msg[wp_part]] + wp_within]
-    wp_offset = (np.cumsum(wp_count) - wp_count).astype(np.int64)
     x_m = _xyz(prog)[wp_rows]
     q_x = quat_normalize(_quat(prog)[wp_rows])
     p_o = apply(sol.rotation[wp_part], sol.translation[wp_part], x_m[:, None, :])[:, 0]
@@ -879,8 +794,8 @@ def correct_log(
     s_part, s_within = _segments_of(n_samples)
     s_rows = tcp_order[lo[s_part] + s_within]
     s_xyz = _xyz(tcp)[s_rows]
-    deviation, segment = _point_to_polyline(
-        s_xyz, s_part, wp_offset, wp_count, p_w, cfg.path_chunk_elements
+    deviation, segment = path_deviation(
+        s_xyz, s_part, p_w, wp_count, chunk_elements=cfg.path_chunk_elements
     )
     has_dev = np.isfinite(deviation)
     dev_n = np.bincount(s_part[has_dev], minlength=n_parts)

@@ -36,7 +36,6 @@ in its fit reports NaN sigmas (null in Arrow).
 from __future__ import annotations
 
 import dataclasses
-import itertools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -615,23 +614,42 @@ _CHUNK = 8192
 
 
 def _in_chunks(n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
-    """``solve`` over consecutive slices of at most :data:`_CHUNK` parts, joined."""
+    """``solve`` over consecutive slices of at most :data:`_CHUNK` parts, joined.
+
+    Each chunk's arrays are copied into the full-size result while they are still in
+    the cache (a join at the end would read every chunk back from memory).
+    """
     if n <= _CHUNK:
         return solve(slice(None))
-    fits = [solve(slice(lo, lo + _CHUNK)) for lo in range(0, n, _CHUNK)]
     joined: dict[str, object] = {}
-    for f in dataclasses.fields(PoseFit):
-        values = [getattr(fit, f.name) for fit in fits]
-        if isinstance(values[0], np.ndarray):
-            if all(v.T.flags.c_contiguous for v in values) and values[0].ndim > 1:
-                # Views of planes: join the contiguous planes, view again.
-                joined[f.name] = np.concatenate([v.T for v in values], axis=-1).T
+    planes: dict[str, npt.NDArray[np.generic]] = {}
+    reasons: list[str] = []
+    for lo in range(0, n, _CHUNK):
+        fit = solve(slice(lo, lo + _CHUNK))
+        hi = lo + fit.n_parts
+        for f in dataclasses.fields(PoseFit):
+            value = getattr(fit, f.name)
+            if f.name == "reason":
+                reasons.extend(value)
+            elif not isinstance(value, np.ndarray):
+                joined.setdefault(f.name, value)
+            elif f.name in planes or (
+                f.name not in joined and value.ndim > 1 and value.T.flags.c_contiguous
+            ):
+                # Views of planes (as the first chunk has them): fill contiguous planes,
+                # view them at the end.
+                if f.name not in planes:
+                    planes[f.name] = np.empty((*value.T.shape[:-1], n), dtype=value.dtype)
+                planes[f.name][..., lo:hi] = value.T
             else:
-                joined[f.name] = np.concatenate(values, axis=0)
-        elif f.name == "reason":
-            joined[f.name] = tuple(itertools.chain.from_iterable(values))
-        else:
-            joined[f.name] = values[0]
+                if f.name not in joined:
+                    joined[f.name] = np.empty((n, *value.shape[1:]), dtype=value.dtype)
+                out = joined[f.name]
+                assert isinstance(out, np.ndarray)
+                out[lo:hi] = value
+    for name, plane in planes.items():
+        joined[name] = plane.T
+    joined["reason"] = tuple(reasons)
     return PoseFit(**joined)  # type: ignore[arg-type]
 
 
