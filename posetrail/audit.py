@@ -13,7 +13,6 @@ order: MCAP ``start_ns``, then log and ``part_seq``. The statistics are
 
 from __future__ import annotations
 
-import contextlib
 import html
 import math
 import re
@@ -31,18 +30,21 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from correct import Status, Tolerances
-from replay.progress import Progress
+from replay.columns import f64_column
 from replay.spc import Capability, Ewma, ImrLimits, RuleHits, capability, ewma, imr_limits
 from replay.spc import western_electric as we_rules
 
 from . import __version__
 from .errors import UsageError
+from .lineage import INGEST_COUNTS, read_ingest
+from .progress import Progress
 from .store import LOG_KEY, Store, open_store
 
 F64 = npt.NDArray[np.float64]
 
 _WORST: Final = 10
 _MIN_CHART: Final = 3  # fewer charted values than this: no limits, no chart
+_PROGRESS_DELAY_S: Final = 0.7  # a quicker audit draws no progress bar at all
 
 
 @dataclass(frozen=True)
@@ -157,35 +159,21 @@ _PART_COLUMNS: Final = (
     "posetrail_version",
     "config_hash",
 )
-_INGEST_COLUMNS: Final = (
-    "messages_read",
-    "messages_decoded",
-    "messages_ignored",
-    "messages_lost",
-    "truncated",
-    "damaged",
-    "stopped_at_byte",
-)
 _GATE: Final = re.compile(r"([A-Za-z_]+) [-+0-9.eE]+(?:[a-z]*)? > ")
-
-
-def _f64(table: pa.Table, name: str) -> F64:
-    col = pc.fill_null(pc.cast(table.column(name), pa.float64()), np.nan)
-    return np.asarray(col.to_numpy(), dtype=np.float64)
 
 
 def _severity(t: pa.Table, tol: Tolerances) -> F64:
     """Worst ``value / limit`` over the correct stage's gates, per part (NaN if unsolved)."""
-    xyz = np.stack([_f64(t, c) for c in ("px_mm", "py_mm", "pz_mm")], axis=1)
-    q = np.stack([_f64(t, c) for c in ("qw", "qx", "qy", "qz")], axis=1)
+    xyz = np.stack([f64_column(t, c) for c in ("px_mm", "py_mm", "pz_mm")], axis=1)
+    q = np.stack([f64_column(t, c) for c in ("qw", "qx", "qy", "qz")], axis=1)
     rot_deg = np.rad2deg(2.0 * np.arctan2(np.linalg.norm(q[:, 1:], axis=1), np.abs(q[:, 0])))
     ratios = np.stack(
         [
             np.linalg.norm(xyz, axis=1) / tol.max_translation_mm,
             rot_deg / tol.max_rotation_deg,
-            _f64(t, "fit_rms_mm") / tol.max_fit_rms_mm,
-            _f64(t, "fit_max_mm") / tol.max_fit_max_mm,
-            _f64(t, "path_max_mm") / tol.max_path_max_mm,
+            f64_column(t, "fit_rms_mm") / tol.max_fit_rms_mm,
+            f64_column(t, "fit_max_mm") / tol.max_fit_max_mm,
+            f64_column(t, "path_max_mm") / tol.max_path_max_mm,
         ],
         axis=1,
     )
@@ -219,12 +207,9 @@ def _read_lineage(store: Store, parts: pa.Table) -> tuple[Mapping[str, object], 
         .sort_by([("start_ns_min", "ascending"), (LOG_KEY, "ascending")])
         .to_pylist()
     )
-    ingest: dict[str, dict[str, object]] = {}
-    with contextlib.suppress(FileNotFoundError):
-        dataset = store.dataset("ingest")
-        cols = [c for c in (LOG_KEY, *_INGEST_COLUMNS) if c in dataset.schema.names]
-        for row in dataset.to_table(columns=cols).to_pylist():
-            ingest[str(row[LOG_KEY])] = row
+    ingest = {
+        str(row[LOG_KEY]): row for row in read_ingest(store, (*INGEST_COUNTS, "stopped_at_byte"))
+    }
     return tuple({**row, **ingest.get(str(row[LOG_KEY]), {})} for row in by_log)
 
 
@@ -283,8 +268,16 @@ def audit_store(
     start = np.asarray(pc.fill_null(parts.column("start_ns"), 0).to_numpy(), dtype=np.int64)
     charts: list[Chart] = []
     skipped: list[tuple[str, str, int]] = []
-    values = {p.column: _f64(parts, p.column) for p in params}
-    with Progress("audit: SPC", len(fixtures) * len(params), enabled=progress) as bar:
+    values = {p.column: f64_column(parts, p.column) for p in params}
+    with Progress(
+        len(fixtures) * len(params),
+        unit="charts",
+        parts=False,
+        label="SPC",
+        enabled=progress is not False,
+        tty_only=progress is None,  # None: only on a terminal
+        delay_s=_PROGRESS_DELAY_S,
+    ) as bar:
         for fixture in fixtures:
             in_fixture = fixture_arr == fixture
             for p in params:

@@ -52,6 +52,7 @@ from .errors import PosetrailError, UsageError
 from .pipeline import LogOutcome, config_hash, process_log
 from .progress import Progress
 from .store import Recovery, filesystem_from_uri, open_store
+from .summary import accounting_line
 
 __all__ = [
     "ENGINES",
@@ -469,8 +470,7 @@ def run_batch(
             failed=summary.status == FAILED,
         )
         if summary.status == FAILED:
-            if progress.tty and progress.enabled:
-                err.write("\n")
+            progress.break_line()
             err.write(f"posetrail: error: {summary.error}\n")
 
     pending = [tasks[i] for i in todo]
@@ -521,17 +521,7 @@ def print_batch_summary(result: BatchResult, out: str, stream: TextIO | None = N
         for k, v in s.status_counts.items():
             totals[k] = totals.get(k, 0) + v
     for s in processed[:_DETAIL_LOGS]:
-        flags = []
-        if s.truncated:
-            flags.append(f"truncated at byte {s.stopped_at_byte}")
-        if s.damaged:
-            flags.append("damaged")
-        flag = f"  [{', '.join(flags)}]" if flags else ""
-        w.write(
-            f"  {Path(s.source).name}  sha256 {s.sha256[:12]}  messages {s.messages_read} read"
-            f" = {s.messages_decoded} decoded + {s.messages_ignored} ignored"
-            f" + {s.messages_lost} lost{flag}\n"
-        )
+        w.write(accounting_line(Path(s.source).name, s.sha256, s) + "\n")
         for line in s.lost:
             w.write(f"    lost {line}\n")
         for note in s.warnings:

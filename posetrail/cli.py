@@ -8,16 +8,20 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from correct import CorrectConfig
 from ingest.errors import IngestError, UnreadableLogError
 
 from . import __version__
 from .errors import PosetrailError, UsageError
+
+if TYPE_CHECKING:
+    from correct import CorrectConfig
 
 EXIT_OK = 0
 EXIT_UNREADABLE = 1
@@ -87,6 +91,13 @@ def _parser() -> argparse.ArgumentParser:
     audit = sub.add_parser("audit", help="post-shift report: summary table, SPC, HTML")
     audit.add_argument("store", type=Path, metavar="DIR")
     audit.add_argument("--html", type=Path, metavar="FILE", help="write the HTML report")
+    audit.add_argument(
+        "--config",
+        type=Path,
+        metavar="FILE.toml",
+        help="the run's configuration: its tolerances set the Cpk spec limits",
+    )
+    audit.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
     export = sub.add_parser("export", help="write corrected programs as RAPID, KRL or CSV")
     export.add_argument("part_ids", nargs="*", metavar="PART_ID", help="parts to export")
@@ -105,7 +116,10 @@ def _check_inputs(paths: Sequence[Path]) -> None:
 
 
 def _load_config(path: Path | None) -> CorrectConfig:
+    # correct (numpy, the solvers) is imported on demand: `trace` does not need it.
     if path is None:
+        from correct import CorrectConfig
+
         return CorrectConfig()
     from .config import load_config
 
@@ -192,7 +206,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     out = args.dir / "store"
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    outcome = process_log(log_path, out, CorrectConfig())
+    outcome = process_log(log_path, out, _load_config(None))
     print_run_summary([outcome], out, time.perf_counter() - t0)
     return EXIT_OK
 
@@ -214,7 +228,8 @@ def _cmd_trace(args: argparse.Namespace) -> int:
 def _cmd_audit(args: argparse.Namespace) -> int:
     from .audit import audit_store, print_audit, write_html
 
-    report = audit_store(args.store)
+    tolerances = _load_config(args.config).tolerances
+    report = audit_store(args.store, tolerances, progress=False if args.no_progress else None)
     print_audit(report)
     if args.html is not None:
         size = write_html(report, args.html)
@@ -255,10 +270,22 @@ _COMMANDS = {
 }
 
 
+# Commands whose every output is complete and closed when they return, so that the
+# program may end without the interpreter's teardown (see _exit_now).
+_FAST_EXIT = frozenset({"trace"})
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; returns its exit code.
+
+    Called as the program (``argv`` is None: the console script, ``python -m
+    posetrail``), a command of ``_FAST_EXIT`` ends the process here instead of returning.
+    """
     parser = _parser()
+    command: str | None = None
     try:
         args = parser.parse_args(argv)
+        command = args.command
         logging.basicConfig(
             level=logging.WARNING - 10 * min(args.verbose, 2),
             format="%(levelname)s %(name)s: %(message)s",
@@ -266,19 +293,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help(sys.stderr)
             return EXIT_USAGE
-        return _COMMANDS[args.command](args)
+        code = _COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"posetrail: error: {exc}", file=sys.stderr)
-        return EXIT_USAGE
+        code = EXIT_USAGE
     except UnreadableLogError as exc:
         print(f"posetrail: error: {exc}", file=sys.stderr)
-        return EXIT_UNREADABLE
+        code = EXIT_UNREADABLE
     except (IngestError, PosetrailError) as exc:
         print(f"posetrail: error: {exc}", file=sys.stderr)
-        return EXIT_UNREADABLE
+        code = EXIT_UNREADABLE
     except KeyboardInterrupt:
         print("posetrail: interrupted", file=sys.stderr)
-        return 130
+        code = 130
+    if argv is None and command in _FAST_EXIT:
+        _exit_now(code)
+    return code
+
+
+def _exit_now(code: int) -> None:
+    """End the process at once, skipping the interpreter's teardown.
+
+    ``trace`` has by now written its recording to a temporary file, flushed and
+    disconnected the stream (which closes the file) and renamed it into place; what
+    normal exit would add is rerun's at-exit shutdown of its idle threads and the
+    freeing of every module, 0.1-0.6 s. Standard streams are flushed first; if that
+    fails (a closed pipe), the normal exit path runs and reports it.
+    """
+    logging.shutdown()
+    try:
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except (OSError, ValueError):
+        return
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,15 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from correct.geometry import (
+    matrix_from_angles,
+    matrix_to_quat,
+    quat_multiply,
+    quat_normalize,
+    rot_x,
+    rot_y,
+    rot_z,
+)
 from ingest.schema import SCHEMAS, Role
 
 __all__ = [
@@ -209,76 +218,6 @@ class Shift:
 # ----------------------------------------------------------------------------- geometry
 
 
-def _rot_x(a: float) -> F64:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def _rot_y(a: float) -> F64:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def _rot_z(a: float) -> F64:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rot_zxy(c_rad: float, a_rad: float, b_rad: float) -> F64:
-    """``Rz(C) · Rx(A) · Ry(B)``: intrinsic z-x'-y'' (the paper's model when B = 0)."""
-    return _rot_z(c_rad) @ _rot_x(a_rad) @ _rot_y(b_rad)
-
-
-def _quat_from_matrix(rot: F64) -> F64:
-    """Unit quaternion ``wxyz`` with ``qw >= 0`` (Shepperd's method, branch on the trace)."""
-    m = rot
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array(
-            [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-        )
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = np.array(
-            [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-        )
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = np.array(
-            [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-        )
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = np.array(
-            [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-        )
-    q = q / np.linalg.norm(q)
-    out: F64 = q if q[0] >= 0 else -q
-    return out
-
-
-def _quat_mul(p: F64, q: F64) -> F64:
-    """Hamilton product of ``wxyz`` quaternions, broadcast over leading axes."""
-    pw, px, py, pz = np.moveaxis(p, -1, 0)
-    qw, qx, qy, qz = np.moveaxis(q, -1, 0)
-    return np.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
-
-
-def _canonical_quat(q: F64) -> F64:
-    """Normalise ``wxyz`` quaternions (last axis) and flip them to ``qw >= 0``."""
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., :1] < 0, -q, q)
-
-
 def _snap_metre_roundtrip(x_mm: F64) -> F64:
     """Nudge values so that ``(x / 1000) * 1000 == x`` exactly in float64.
 
@@ -425,7 +364,7 @@ def _make_fixtures(config: SimConfig, rng: np.random.Generator) -> list[_Fixture
         # Calibration is never exactly the drawing: a fraction of a mm and a tiny tilt.
         trans = _snap_metre_roundtrip(np.array([x, y, z]) + rng.uniform(-0.5, 0.5, 3))
         tilt = np.deg2rad(rng.uniform(-0.05, 0.05, 2))
-        rot = _rot_z(np.deg2rad(yaw_deg)) @ _rot_x(tilt[0]) @ _rot_y(tilt[1])
+        rot = rot_z(np.deg2rad(yaw_deg)) @ rot_x(tilt[0]) @ rot_y(tilt[1])
         fixtures.append(
             _Fixture(
                 fixture_id=f"FX-{i + 1:02d}",
@@ -520,6 +459,13 @@ class _Acc:
             self.cols.setdefault(k, []).append(v)
 
 
+def _pose_fields(p_mm: F64, q_wxyz: F64) -> dict[str, float]:
+    """The pose columns of a TRANSFORM or PROGRAMS row."""
+    x, y, z = (float(v) for v in p_mm)
+    qw, qx, qy, qz = (float(v) for v in q_wxyz)
+    return {"x_mm": x, "y_mm": y, "z_mm": z, "qw": qw, "qx": qx, "qy": qy, "qz": qz}
+
+
 def _latency_ns(rng: np.random.Generator, config: SimConfig, n: int) -> I64:
     lo, hi = config.latency_ms
     return np.round(rng.uniform(lo, hi, n) * 1e6).astype(np.int64)
@@ -592,25 +538,19 @@ def simulate_shift(config: SimConfig) -> Shift:
     tf_rows: list[tuple[str, F64, F64]] = [(f.fixture_id, f.trans, f.rot) for f in fixtures]
     if config.workpiece_transform:
         # A generic cell-level workpiece frame, deliberately not any fixture's pose.
-        rot_wp = _rot_z(np.deg2rad(0.5))
+        rot_wp = rot_z(np.deg2rad(0.5))
         tf_rows.append(
             (WORKPIECE_FRAME, _snap_metre_roundtrip(np.array([950.0, 0.0, 150.0])), rot_wp)
         )
     stamp_tf = t_tf - int(_latency_ns(rng, config, 1)[0])
     for child, trans, rot in tf_rows:
-        q = _quat_from_matrix(rot)
+        q = matrix_to_quat(rot)
         tf.add(
             log_time_ns=t_tf,
             stamp_ns=stamp_tf,
             parent_frame=BASE_FRAME,
             child_frame=child,
-            x_mm=float(trans[0]),
-            y_mm=float(trans[1]),
-            z_mm=float(trans[2]),
-            qw=float(q[0]),
-            qx=float(q[1]),
-            qy=float(q[2]),
-            qz=float(q[3]),
+            **_pose_fields(trans, q),
             topic=TOPIC_TF_STATIC,
         )
 
@@ -626,13 +566,7 @@ def simulate_shift(config: SimConfig) -> Shift:
                 stamp_ns=stamp,
                 program_id=prog.program_id,
                 index=k,
-                x_mm=float(p[0]),
-                y_mm=float(p[1]),
-                z_mm=float(p[2]),
-                qw=float(_TOOL_DOWN_WXYZ[0]),
-                qx=float(_TOOL_DOWN_WXYZ[1]),
-                qy=float(_TOOL_DOWN_WXYZ[2]),
-                qz=float(_TOOL_DOWN_WXYZ[3]),
+                **_pose_fields(p, _TOOL_DOWN_WXYZ),
                 motion=prog.motion[k],
                 speed_mm_s=float(prog.speed_mm_s[k]),
                 laser_power_w=float(prog.laser_power_w[k]),
@@ -670,8 +604,8 @@ def simulate_shift(config: SimConfig) -> Shift:
         )
 
         a_deg, c_deg, b_deg = plan.angles_deg
-        rot_om = _rot_zxy(np.deg2rad(c_deg), np.deg2rad(a_deg), np.deg2rad(b_deg))
-        q_om = _quat_from_matrix(rot_om)
+        rot_om = matrix_from_angles(np.deg2rad(a_deg), np.deg2rad(c_deg), np.deg2rad(b_deg))
+        q_om = matrix_to_quat(rot_om)
         t_om = plan.trans
 
         # Start event, then the probe cycle.
@@ -732,7 +666,7 @@ def simulate_shift(config: SimConfig) -> Shift:
         else:
             rot_wm = fixture.rot
             trans_wm = fixture.trans
-        q_wm = _quat_from_matrix(rot_wm)
+        q_wm = matrix_to_quat(rot_wm)
 
         n_tcp = duration_ns // tcp_dt_ns + 1
         stamp_tcp = t_motion + np.arange(n_tcp, dtype=np.int64) * tcp_dt_ns
@@ -742,7 +676,7 @@ def simulate_shift(config: SimConfig) -> Shift:
         p_w_noisy = _snap_metre_roundtrip(
             p_w + prng.normal(0.0, config.tracking_noise_mm, p_w.shape)
         )
-        q_tool = _quat_mul(q_wm, _TOOL_DOWN_WXYZ)
+        q_tool = quat_multiply(q_wm, _TOOL_DOWN_WXYZ)
         dq = np.concatenate(
             [
                 np.ones((n_tcp, 1)),
@@ -750,7 +684,7 @@ def simulate_shift(config: SimConfig) -> Shift:
             ],
             axis=1,
         )
-        q_tcp = _canonical_quat(_quat_mul(np.broadcast_to(q_tool, (n_tcp, 4)), dq))
+        q_tcp = quat_normalize(quat_multiply(np.broadcast_to(q_tool, (n_tcp, 4)), dq))
         tcp_chunks.append(
             {
                 "log_time_ns": stamp_tcp + _latency_ns(prng, config, n_tcp),

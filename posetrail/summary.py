@@ -11,9 +11,28 @@ import pyarrow.compute as pc
 from correct.schema import Status
 
 if TYPE_CHECKING:
+    from ingest.reader import FileReport
+
+    from .batch import LogSummary
     from .pipeline import LogOutcome
 
 _WORST = 8
+
+
+def accounting_line(name: str, sha256: str, r: FileReport | LogSummary) -> str:
+    """A log's message account, one line: ``NAME  sha256 <12 hex>  messages N read = D
+    decoded + I ignored + L lost`` and ``[truncated at byte B, damaged]`` if so."""
+    flags = []
+    if r.truncated:
+        flags.append(f"truncated at byte {r.stopped_at_byte}")
+    if r.damaged:
+        flags.append("damaged")
+    flag = f"  [{', '.join(flags)}]" if flags else ""
+    return (
+        f"  {name}  sha256 {sha256[:12]}  messages {r.messages_read} read"
+        f" = {r.messages_decoded} decoded + {r.messages_ignored} ignored"
+        f" + {r.messages_lost} lost{flag}"
+    )
 
 
 def print_run_summary(outcomes: Sequence[LogOutcome], out: Path, seconds: float) -> None:
@@ -22,17 +41,7 @@ def print_run_summary(outcomes: Sequence[LogOutcome], out: Path, seconds: float)
     totals: dict[str, int] = {}
     for o in outcomes:
         r = o.report
-        flags = []
-        if r.truncated:
-            flags.append(f"truncated at byte {r.stopped_at_byte}")
-        if r.damaged:
-            flags.append("damaged")
-        flag = f"  [{', '.join(flags)}]" if flags else ""
-        print(
-            f"  {o.source.name}  sha256 {r.source_sha256[:12]}  messages {r.messages_read} read"
-            f" = {r.messages_decoded} decoded + {r.messages_ignored} ignored"
-            f" + {r.messages_lost} lost{flag}"
-        )
+        print(accounting_line(o.source.name, r.source_sha256, r))
         for t in r.topics:
             if t.messages_lost:
                 why = "; ".join(f"{n}× {w}" for w, n in t.reasons)

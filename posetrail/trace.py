@@ -33,8 +33,11 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
+from replay.columns import REQUIRED_COLUMNS
+
 from . import __version__
 from .errors import PosetrailError, UsageError
+from .lineage import INGEST_COUNTS, read_ingest
 from .store import LOG_KEY, Store, open_store, safe_name
 
 _DETAIL_DATASETS: Final = ("features", "programs", "path")
@@ -42,16 +45,6 @@ _STORE_PARTITIONS: Final = ("date", "fixture")  # hive keys besides the log
 _SUGGESTIONS: Final = 5
 _DIFFLIB_POOL: Final = 500
 _LINEAGE_COLUMNS: Final = ("source_file", "source_sha256", "posetrail_version", "config_hash")
-_INGEST_COLUMNS: Final = (
-    LOG_KEY,
-    "source_file",
-    "messages_read",
-    "messages_decoded",
-    "messages_ignored",
-    "messages_lost",
-    "truncated",
-    "damaged",
-)
 
 
 class UnknownPartError(PosetrailError):
@@ -171,8 +164,6 @@ def find_part(store_location: Path | str | Store, part_id: str) -> PartRuns:
     UnknownPartError
         No run of ``part_id``; carries the closest ids in the store.
     """
-    from replay import REQUIRED_COLUMNS
-
     t0 = time.perf_counter()
     store = open_store(store_location)
     parts_ds = _dataset(store, "parts")
@@ -234,14 +225,7 @@ def _empty(columns: list[str]) -> pa.Table:
 def _lineage(store: Store, part_id: str, parts: pa.Table, keys: list[str]) -> dict[str, str]:
     """Inputs with their hashes, versions and configuration hashes of every run."""
     runs = parts.select([LOG_KEY, "source_part_seq", *_LINEAGE_COLUMNS]).to_pylist()
-    ingest: list[dict[str, object]] = []
-    with contextlib.suppress(FileNotFoundError):
-        ingest_ds = store.dataset("ingest")
-        names = ingest_ds.schema.names
-        ingest = ingest_ds.to_table(
-            filter=pc.field(LOG_KEY).isin(keys),
-            columns=[c for c in _INGEST_COLUMNS if c in names],
-        ).to_pylist()
+    ingest = read_ingest(store, ("source_file", *INGEST_COUNTS), keys)
     log_rrds: list[str] = []
     for sha in dict.fromkeys(str(r["source_sha256"]) for r in runs):
         with contextlib.suppress(ValueError, OSError, TypeError):

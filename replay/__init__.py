@@ -1,17 +1,28 @@
-"""Parquet / Arrow tables → rerun recordings; the only package that imports rerun."""
+"""Parquet / Arrow tables → rerun recordings; the only package that imports rerun.
+
+``replay.recording`` (and with it rerun, a third of a second to import) is loaded on
+first use of one of its names, so that ``replay.columns``, ``replay.spc`` and
+``replay.errors`` stay cheap for the commands that chart, or search a store before
+they write a recording.
+"""
 
 from __future__ import annotations
 
+import importlib
+from typing import TYPE_CHECKING, Any
+
+from replay.columns import REQUIRED_COLUMNS
 from replay.errors import MissingColumnsError, ReplayError
-from replay.recording import (
-    DEFAULT_RESIDUAL_SCALE,
-    REQUIRED_COLUMNS,
-    RecordingSummary,
-    default_blueprint,
-    fixture_entity_path,
-    part_entity_path,
-    write_recording,
-)
+
+if TYPE_CHECKING:
+    from replay.recording import (
+        DEFAULT_RESIDUAL_SCALE,
+        RecordingSummary,
+        default_blueprint,
+        fixture_entity_path,
+        part_entity_path,
+        write_recording,
+    )
 
 __all__ = [
     "DEFAULT_RESIDUAL_SCALE",
@@ -24,3 +35,26 @@ __all__ = [
     "part_entity_path",
     "write_recording",
 ]
+
+_FROM_RECORDING = frozenset(
+    {
+        "DEFAULT_RESIDUAL_SCALE",
+        "RecordingSummary",
+        "default_blueprint",
+        "fixture_entity_path",
+        "part_entity_path",
+        "write_recording",
+    }
+)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _FROM_RECORDING:
+        value = getattr(importlib.import_module("replay.recording"), name)
+        globals()[name] = value  # once loaded, a plain module attribute
+        return value
+    raise AttributeError(f"module 'replay' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -54,6 +54,8 @@ import pyarrow.compute as pc
 import rerun as rr
 import rerun.blueprint as rrb
 
+from replay.columns import PART_EXTRA_INFO, PART_INFO, REQUIRED_COLUMNS
+from replay.columns import f64_column as _f64
 from replay.errors import MissingColumnsError, ReplayError
 
 F64 = npt.NDArray[np.float64]
@@ -87,94 +89,6 @@ _RED: Final = (234, 67, 53)
 _ORANGE: Final = (251, 140, 0)
 _GREY: Final = (158, 158, 158)
 _MAGENTA: Final = (200, 60, 200)
-
-_T_W_O_COLUMNS: Final = (
-    "T_W_O_x_mm",
-    "T_W_O_y_mm",
-    "T_W_O_z_mm",
-    "T_W_O_qw",
-    "T_W_O_qx",
-    "T_W_O_qy",
-    "T_W_O_qz",
-)
-_PART_INFO: Final = (
-    "job_id",
-    "program_id",
-    "fixture_id",
-    "status",
-    "status_reason",
-    "method",
-    "calibration",
-)
-_PARTS_REQUIRED: Final = (
-    "part_id",
-    "part_seq",
-    *_PART_INFO,
-    "start_ns",
-    "A_deg",
-    "B_deg",
-    "C_deg",
-    "px_mm",
-    "py_mm",
-    "pz_mm",
-    "qw",
-    "qx",
-    "qy",
-    "qz",
-    "fit_rms_mm",
-    "fit_max_mm",
-    "path_rms_mm",
-    "path_max_mm",
-    *_T_W_O_COLUMNS,
-)
-_FEATURES_REQUIRED: Final = (
-    "part_id",
-    "part_seq",
-    "feature_id",
-    "nominal_x_mm",
-    "nominal_y_mm",
-    "nominal_z_mm",
-    "measured_x_mm",
-    "measured_y_mm",
-    "measured_z_mm",
-    "fitted_x_mm",
-    "fitted_y_mm",
-    "fitted_z_mm",
-    "residual_mm",
-    "outlier",
-)
-_PROGRAMS_REQUIRED: Final = (
-    "part_id",
-    "part_seq",
-    "index",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "nominal_x_mm",
-    "nominal_y_mm",
-    "nominal_z_mm",
-)
-_PATH_REQUIRED: Final = (
-    "part_id",
-    "part_seq",
-    "log_time_ns",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "deviation_mm",
-)
-# Optional parts columns shown in each part's AnyValues when present (e.g. from a store).
-_PART_EXTRA_INFO: Final = ("log", "source_file", "source_sha256", "source_part_seq")
-
-REQUIRED_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = MappingProxyType(
-    {
-        "parts": _PARTS_REQUIRED,
-        "features": _FEATURES_REQUIRED,
-        "programs": _PROGRAMS_REQUIRED,
-        "path": _PATH_REQUIRED,
-    }
-)
-"""The columns :func:`write_recording` reads from each table (read only these)."""
 
 # (entity, parts column, series name) for the per-part residual and pose series.
 _SERIES: Final = (
@@ -301,13 +215,13 @@ def write_recording(
         raise ReplayError(f"residual_scale must be a positive number, got {residual_scale!r}")
     if not path.parent.is_dir():
         raise ReplayError(f"output directory does not exist: {path.parent}")
-    for name, table, required in (
-        ("parts", parts, _PARTS_REQUIRED),
-        ("features", features, _FEATURES_REQUIRED),
-        ("programs", programs, _PROGRAMS_REQUIRED),
-        ("path", path_samples, _PATH_REQUIRED),
+    for name, table in (
+        ("parts", parts),
+        ("features", features),
+        ("programs", programs),
+        ("path", path_samples),
     ):
-        missing = set(required) - set(table.column_names)
+        missing = set(REQUIRED_COLUMNS[name]) - set(table.column_names)
         if missing:
             raise MissingColumnsError(name, missing)
 
@@ -358,11 +272,6 @@ def write_recording(
 def _escape(text: str) -> str:
     # An empty segment is not a valid entity path part; show a placeholder instead.
     return str(rr.escape_entity_path_part(text if text else _EMPTY_ID))
-
-
-def _f64(table: pa.Table, name: str) -> F64:
-    col = pc.fill_null(pc.cast(table.column(name), pa.float64()), np.nan)
-    return np.asarray(col.to_numpy(), dtype=np.float64)
 
 
 def _xyz(table: pa.Table, prefix: str, suffix: str = "_mm") -> F64:
@@ -506,7 +415,7 @@ class _Shift:
             )
         label, entity = _part_entities(part_id)
         extra_info = {
-            name: _strings(parts, name) for name in _PART_EXTRA_INFO if name in parts.column_names
+            name: _strings(parts, name) for name in PART_EXTRA_INFO if name in parts.column_names
         }
 
         start_col = parts.column("start_ns")
@@ -556,7 +465,7 @@ class _Shift:
             part_id=part_id,
             label=label,
             entity=entity,
-            info={name: _strings(parts, name) for name in _PART_INFO} | extra_info,
+            info={name: _strings(parts, name) for name in PART_INFO} | extra_info,
             seq=seq_arr,
             start_ns=start_ns,
             has_t=has_t,

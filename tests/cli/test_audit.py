@@ -14,6 +14,7 @@ import pytest
 from correct import schema
 from posetrail.audit import AuditReport, audit_store, render_html, write_html
 from posetrail.cli import main
+from posetrail.config import load_config
 from replay.spc import imr_limits
 from tests.replay.builders import Tables, build_tables, part_row, sha_of, synthetic_log, write_store
 
@@ -169,3 +170,40 @@ def test_html_renders_in_headless_chromium(report: AuditReport, tmp_path: Path) 
     assert blue > 2000, blue
     red = (np.abs(rgb - np.array([0xD9, 0x30, 0x25])).sum(axis=2) < 60).sum()
     assert red > 200, red  # limit lines and rule hits
+
+
+def test_config_sets_the_spec_limits(
+    store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # The same TOML `posetrail run --config` takes: its tolerances are the Cpk spec limits.
+    config = tmp_path / "tight.toml"
+    config.write_text("[tolerances]\nmax_translation_mm = 1.0\nmax_fit_rms_mm = 0.02\n")
+    html = tmp_path / "audit.html"
+    assert main(["audit", str(store), "--config", str(config), "--html", str(html)]) == 0
+    tight = capsys.readouterr().out
+    assert main(["audit", str(store)]) == 0
+    default = capsys.readouterr().out
+
+    def cpk(out: str, fixture: str, label: str) -> float:
+        line = next(ln for ln in out.splitlines() if re.match(rf"\s+{fixture}\s+{label}\s", ln))
+        return float(line.split()[-2] if line.rstrip().endswith("DRIFT?") else line.split()[-1])
+
+    # Cpk = min(USL - mean, mean - LSL) / 3σ: limits 5× closer, Cpk about 5× smaller.
+    assert cpk(tight, "F2", "px") == pytest.approx(cpk(default, "F2", "px") / 5, rel=0.05)
+    text = html.read_text(encoding="utf-8")
+    assert "±1 mm" in text and "USL 0.02 mm" in text and "±5 mm" not in text
+    report = audit_store(store, load_config(config).tolerances, progress=False)
+    px = next(c for c in report.charts if (c.fixture_id, c.param.label) == ("F2", "px"))
+    assert px.capability is not None
+    assert (px.capability.lsl, px.capability.usl) == (-1.0, 1.0)
+    assert report.tolerances.max_rotation_deg == 2.0  # not in the file: the default
+
+
+def test_bad_config_is_a_usage_error(
+    store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "bad.toml"
+    config.write_text("[tolerances]\nmax_translation = 1.0\n")
+    assert main(["audit", str(store), "--config", str(config)]) == 2
+    assert "unknown setting(s) max_translation" in capsys.readouterr().err
+    assert main(["audit", str(store), "--config", str(tmp_path / "none.toml")]) == 2

@@ -13,7 +13,7 @@ import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 import pytest
 
-from posetrail.cli import main
+from posetrail.cli import _COMMANDS, main
 
 ENCODINGS = ("ros2", "json", "protobuf")
 
@@ -145,7 +145,7 @@ def test_exit_codes_and_messages(tmp_path: Path, capsys) -> None:
     assert "--parts must be at least 1" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command", ["run", "ingest", "simulate", "demo"])
+@pytest.mark.parametrize("command", sorted(_COMMANDS))
 def test_every_command_has_help(command: str) -> None:
     proc = subprocess.run(
         [sys.executable, "-m", "posetrail", command, "--help"],

@@ -131,6 +131,34 @@ def test_trace_finds_every_run_across_logs(
     assert json.loads(lineage["ingest"])[0]["messages_read"] == 10
 
 
+def test_the_program_ends_fast_with_every_output_complete(store: Path, tmp_path: Path) -> None:
+    # As the program, `trace` skips the interpreter's teardown (os._exit): stdout must
+    # be flushed and the recording closed and in place by then, and errors still exit 1.
+    rrd = tmp_path / "p1.rrd"
+    proc = subprocess.run(
+        [sys.executable, "-m", "posetrail", "trace", "P-1", "--store", str(store),
+         "--rrd", str(rrd)],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "part 'P-1': 3 run(s) in 2 log(s)" in proc.stdout
+    assert proc.stdout.rstrip().splitlines()[-1].startswith(f"recording: {rrd}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["p1.rrd"]  # no temporary left
+    in_process = tmp_path / "in-process" / "p1.rrd"
+    in_process.parent.mkdir()
+    trace_part(store, "P-1", in_process)
+    done = subprocess.run(
+        [str(RERUN), "rrd", "compare", "--unordered", str(in_process), str(rrd)],
+        capture_output=True, text=True, timeout=60, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    proc = subprocess.run(
+        [sys.executable, "-m", "posetrail", "trace", "P-l", "--store", str(store)],
+        capture_output=True, text=True, check=False, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 1 and "closest matches: 'P-1'" in proc.stderr
+
+
 def test_untrusted_id_is_traced_safely(store: Path, tmp_path: Path) -> None:
     nasty = "../../etc/x y"
     result = trace_part(store, nasty, tmp_path / "nasty.rrd")
@@ -176,18 +204,6 @@ def test_open_spawns_a_detached_loopback_viewer(
     assert args[1:] == ["--bind", "127.0.0.1", str(rrd)]
     assert Path(args[0]).name == "rerun"
     assert kw["start_new_session"] is True
-
-
-@pytest.mark.parametrize("command", ["trace", "audit"])
-def test_commands_have_help(command: str) -> None:
-    proc = subprocess.run(
-        [sys.executable, "-m", "posetrail", command, "--help"],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert proc.returncode == 0
-    assert "usage: posetrail" in proc.stdout
 
 
 @pytest.mark.slow
