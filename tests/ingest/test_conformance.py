@@ -8,6 +8,7 @@ store messages out of log-time order).
 from __future__ import annotations
 
 import json
+import os
 from collections import Counter
 from pathlib import Path
 
@@ -15,7 +16,9 @@ import pytest
 
 from ingest.reader import read_log, scan
 
-_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "conformance" / "data"
+# shared/ lies beside the checkout (as in CI); POSETRAIL_SHARED points elsewhere.
+_SHARED = Path(os.environ.get("POSETRAIL_SHARED", Path(__file__).resolve().parents[3] / "shared"))
+_DATA = _SHARED / "conformance" / "data"
 _FILES = sorted(_DATA.glob("*/*.mcap"))
 
 
@@ -31,9 +34,9 @@ def _expected(path: Path) -> Counter[tuple[int, int, bytes]]:
 
 
 def test_the_suite_is_present() -> None:
-    if not _FILES:
+    if not _FILES and os.environ.get("CI") != "true":
         pytest.skip(f"conformance data not found at {_DATA}")
-    assert len(_FILES) == 416
+    assert len(_FILES) == 416, f"expected the 416 MCAP conformance files under {_DATA}"
 
 
 @pytest.mark.parametrize("path", _FILES, ids=[p.name for p in _FILES])
