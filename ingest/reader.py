@@ -79,6 +79,7 @@ class FileReport:
             "stopped_at_byte": self.stopped_at_byte,
             "reader": self.reader,
             "posetrail_version": version,
+            "problems": "; ".join(self.problems),
         }
 
 
@@ -472,6 +473,13 @@ class LogReader:
             out: dict[Role, pa.Table] = {}
             for role in Role:
                 table = _concat_sorted(role, pending[role])
+                late = int(np.count_nonzero(table.column("log_time_ns").to_numpy() < last_cut))
+                if late:  # chunks far out of log-time order: say so, keep the rows
+                    raw.problems.append(
+                        f"{late} {role.value} row(s) arrived after the segment cut at"
+                        f" {last_cut} ns (chunks out of log-time order); kept in the next"
+                        " segment, where a part window may not reach them"
+                    )
                 if cut is None:
                     out[role], pending[role] = table, []
                     continue
@@ -496,8 +504,8 @@ class LogReader:
                 continue
             cut = _latest_start(pending[Role.PART_EVENT], last_cut, chunk_start)
             if cut is not None:
-                last_cut = cut
                 yield emit(cut)
+                last_cut = cut
         for cid, buf in raw.channels.items():
             account(cid, buf.pieces)
             buf.pieces = []

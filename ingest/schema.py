@@ -145,6 +145,8 @@ INGEST_REPORT = pa.schema(
         pa.field("stopped_at_byte", pa.int64(), nullable=True),
         pa.field("reader", pa.string(), nullable=False),
         pa.field("posetrail_version", pa.string(), nullable=False),
+        # What reading met that is not a lost message: no footer, where it stopped, ...
+        pa.field("problems", pa.string(), nullable=False),
     ]
 )
 

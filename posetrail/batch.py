@@ -255,7 +255,7 @@ def _summarise(task: Task, outcome: LogOutcome, seconds: float) -> LogSummary:
         damaged=r.damaged,
         stopped_at_byte=r.stopped_at_byte,
         lost=lost,
-        warnings=tuple(outcome.result.warnings),
+        warnings=tuple(f"reading: {p}" for p in r.problems) + tuple(outcome.result.warnings),
         not_ok=tuple((x["part_id"], x["status"], x["status_reason"]) for x in rows),
         recording=None if outcome.recording is None else str(outcome.recording),
     )

@@ -30,6 +30,11 @@ log = logging.getLogger(__name__)
 DATASETS = ("parts", "features", "programs", "path")
 
 
+# Settings that bound memory or speed but never change a result: not part of the hash,
+# so tuning them does not make every log in a store look out of date.
+_NOT_HASHED = frozenset({"path_chunk_elements"})
+
+
 def config_hash(config: CorrectConfig) -> str:
     """A stable hash of everything that changes the results."""
 
@@ -42,7 +47,8 @@ def config_hash(config: CorrectConfig) -> str:
             return value.value
         return value
 
-    text = json.dumps({"version": __version__, "config": plain(config)}, sort_keys=True)
+    settings = {k: v for k, v in plain(config).items() if k not in _NOT_HASHED}
+    text = json.dumps({"version": __version__, "config": settings}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

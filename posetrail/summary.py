@@ -42,6 +42,8 @@ def print_run_summary(outcomes: Sequence[LogOutcome], out: Path, seconds: float)
     for o in outcomes:
         r = o.report
         print(accounting_line(o.source.name, r.source_sha256, r))
+        for problem in r.problems:
+            print(f"    reading: {problem}")
         for t in r.topics:
             if t.messages_lost:
                 why = "; ".join(f"{n}× {w}" for w, n in t.reasons)

@@ -44,6 +44,20 @@ def reference(fleet, tmp_path_factory) -> Path:
     return store
 
 
+def _wait_group_gone(pgid: int, timeout: float = 30.0) -> None:
+    """Until no process of the group is left (a zombie of ours excepted)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        except PermissionError:
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"process group {pgid} still alive after {timeout} s")
+
+
 def _popen(*args: str | Path) -> subprocess.Popen[str]:
     return subprocess.Popen(
         [sys.executable, "-m", "posetrail", "run", *map(str, args), "--no-progress"],
@@ -128,6 +142,7 @@ def test_sigkill_mid_run_then_rerun_gives_the_uninterrupted_store(
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
+    _wait_group_gone(proc.pid)  # the workers die asynchronously: their locks go with them
     committed = len(list((store / "_commits").glob("*.json")))
     assert 1 <= committed < 4, "the kill came too late to interrupt anything"
     assert run(fleet, "--out", store, "--jobs", "2", "--no-recording") == 0

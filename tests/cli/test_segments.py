@@ -79,3 +79,51 @@ def test_segmented_run_writes_the_same_store(log: Path, tmp_path: Path) -> None:
                 assert same.mean() > 0.99
             else:
                 assert x.to_pylist() == y.to_pylist(), f"{dataset}.{name}"
+
+
+def test_memory_knobs_do_not_change_the_configuration_hash() -> None:
+    import dataclasses
+
+    from posetrail.pipeline import config_hash
+
+    base = CorrectConfig()
+    tuned = dataclasses.replace(base, path_chunk_elements=1 << 12)
+    assert config_hash(tuned) == config_hash(base)
+    assert config_hash(dataclasses.replace(base, outlier_k_sigma=4.0)) != config_hash(base)
+
+
+def test_rows_behind_a_cut_are_reported(log: Path, tmp_path: Path) -> None:
+    """Messages written far out of log-time order land after the segment they belong to:
+    the rows are kept (nothing is lost) and the report says so."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    with log.open("rb") as src:
+        reader = make_reader(src)
+        summary = reader.get_summary()
+        assert summary is not None
+        messages = [(c, m) for _s, c, m in reader.iter_messages(log_time_order=True)]
+    tcp = [i for i, (c, _m) in enumerate(messages) if c.topic == "/robot/tcp_pose"]
+    late = set(tcp[:300])  # the first 300 poses are written last
+    order = [i for i in range(len(messages)) if i not in late] + sorted(late)
+    path = tmp_path / "late.mcap"
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=16_384)
+        w.start()
+        ids: dict[int, int] = {}
+        for cid, ch in summary.channels.items():
+            sch = summary.schemas[ch.schema_id]
+            sid = w.register_schema(sch.name, sch.encoding, sch.data)
+            ids[cid] = w.register_channel(ch.topic, ch.message_encoding, sid)
+        for i in order:
+            c, m = messages[i]
+            w.add_message(ids[c.id], log_time=m.log_time, data=m.data, publish_time=m.log_time)
+        w.finish()
+    segmented = LogReader(path, segment_rows=5_000)
+    rows = sum(seg[Role.TCP_POSE].num_rows for seg in segmented.segments())
+    report = segmented.report
+    assert report is not None
+    assert rows == len(tcp) and report.messages_lost == 0
+    assert any("arrived after the segment cut" in p for p in report.problems)
+    # Read whole, the same file has nothing to report: order does not matter there.
+    assert not any("segment cut" in p for p in read_log(path).report.problems)

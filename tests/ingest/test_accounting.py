@@ -168,3 +168,16 @@ def test_orphan_and_duplicate_features_are_lost_with_reasons(tmp_path: Path) -> 
     assert feats.column("measured_x_mm").to_pylist() == [1.1]
     r = result.report
     assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
+
+
+def test_reading_problems_reach_the_ingest_table(tmp_path: Path, tables) -> None:
+    full = write_log(tables, tmp_path / "full.mcap", "ros2", chunk_size=2048)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(full.read_bytes()[: full.stat().st_size // 2])
+    r = read_log(cut).report
+    files, _ = report_tables([r], "test")
+    (row,) = files.to_pylist()
+    assert row["truncated"] and row["stopped_at_byte"] == r.stopped_at_byte
+    assert (
+        "runs past the end of the file" in row["problems"] or "inside a record" in row["problems"]
+    )
