@@ -100,6 +100,41 @@ def decompress_chunk(mm: mmap.mmap, body: int, length: int) -> bytes:
     return data
 
 
+def decompress_partial_chunk(mm: mmap.mmap, body: int, size: int) -> bytes:
+    """What can be decompressed of a chunk cut off by the end of the file (a recorder
+    killed mid-write): the records it starts with, the last one possibly incomplete."""
+    try:
+        compression, off = _string(mm, body + 28)
+        data_off = off + 8
+        raw = mm[data_off:size]
+        if compression == "zstd":
+            return bytes(zstandard.ZstdDecompressor().decompressobj().decompress(raw))
+        if compression == "lz4":
+            import lz4.frame
+
+            out = lz4.frame.LZ4FrameDecompressor()
+            return bytes(out.decompress(raw))
+        if compression == "":
+            return bytes(raw)
+    except Exception:
+        return b""
+    return b""
+
+
+def complete_records(data: bytes) -> list[tuple[int, int, int]]:
+    """(opcode, body offset, body length) of the complete records at the start of data."""
+    out = []
+    pos = 0
+    while pos + 9 <= len(data):
+        op, length = _rec(data, pos)
+        body = pos + 9
+        if body + length > len(data):
+            break
+        out.append((op, body, length))
+        pos = body + length
+    return out
+
+
 def message_index_entries(mm: mmap.mmap, body: int, length: int) -> tuple[int, I64, I64]:
     """(channel id, log times, offsets) of one MessageIndex record."""
     (cid,) = _u16(mm, body)

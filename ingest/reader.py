@@ -266,6 +266,21 @@ def _release(mm: mmap.mmap, start: int, stop: int) -> None:
         mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
 
 
+def _recover_partial_chunk(raw: RawLog, mm: mmap.mmap, pos: int, size: int) -> None:
+    """The complete messages of a chunk the recorder was still writing when it died."""
+    data = fs.decompress_partial_chunk(mm, pos + 9, size)
+    records = fs.complete_records(data) if data else []
+    n = sum(1 for op, _b, _l in records if op == fs.OP_MESSAGE)
+    if not records:
+        return
+    try:
+        _walk_into(raw, data, records)
+    except (ValueError, struct.error, UnicodeDecodeError) as exc:
+        raw.problems.append(f"partial chunk at byte {pos} unusable: {exc}")
+        return
+    raw.problems.append(f"recovered {n} complete message(s) from the partial chunk at byte {pos}")
+
+
 def walk(path: Path, raw: RawLog) -> Iterator[int]:
     """Walk a file's records into ``raw``, yielding after each chunk its start time.
 
@@ -317,6 +332,9 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
             raw.truncated = True
             raw.stopped_at_byte = pos
             raw.problems.append(f"record at byte {pos} runs past the end of the file ({size})")
+            if op == fs.OP_CHUNK:
+                flush()
+                _recover_partial_chunk(raw, mm, pos, size)
             break
         try:
             if op == fs.OP_MESSAGE_INDEX:

@@ -529,7 +529,8 @@ def print_batch_summary(result: BatchResult, out: str, stream: TextIO | None = N
     if len(processed) > _DETAIL_LOGS:
         w.write(f"  ... and {len(processed) - _DETAIL_LOGS} more log(s) (see ingest/)\n")
     if totals:
-        w.write("  parts: " + ", ".join(f"{v} {k}" for k, v in totals.items() if v) + "\n")
+        counts = ", ".join(f"{v} {k}" for k, v in totals.items() if v) or "none"
+        w.write(f"  parts: {counts}\n")
     rows = [row for s in processed for row in s.not_ok]
     if rows:
         w.write("  not ok:\n")

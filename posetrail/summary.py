@@ -52,7 +52,7 @@ def print_run_summary(outcomes: Sequence[LogOutcome], out: Path, seconds: float)
             print(f"    note: {w}")
         for k, v in o.status_counts.items():
             totals[k] = totals.get(k, 0) + v
-    print("  parts: " + ", ".join(f"{v} {k}" for k, v in totals.items() if v))
+    print("  parts: " + (", ".join(f"{v} {k}" for k, v in totals.items() if v) or "none"))
     rows = []
     for o in outcomes:
         parts = o.result.parts

@@ -53,3 +53,27 @@ def test_cut_log(full, tmp_path: Path, fraction: float) -> None:
     if starts > ends:
         last = parts.sort_by("part_seq").column("status").to_pylist()[-1]
         assert last == "incomplete"
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_messages_of_the_chunk_being_written_are_recovered(tmp_path: Path, compression) -> None:
+    """Killed mid-chunk: the complete messages the recorder had already put into the
+    chunk it was writing (whole compressed blocks) still arrive."""
+    shift = simulate_shift(SimConfig(n_parts=3, seed=2))
+    path = write_log(
+        shift.tables, tmp_path / "one.mcap", "ros2", compression=compression, chunk_size=4 << 20
+    )  # one big chunk: a cut anywhere is inside it
+    whole = read_log(path)
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    got = read_log(cut)
+    r = got.report
+    assert r.truncated and any("recovered" in p for p in r.problems)
+    tcp, ref = got.tables[Role.TCP_POSE], whole.tables[Role.TCP_POSE]
+    assert 0 < tcp.num_rows < ref.num_rows
+    np.testing.assert_array_equal(
+        tcp.column("log_time_ns").to_numpy(),
+        ref.column("log_time_ns").to_numpy()[: tcp.num_rows],
+    )
+    assert r.messages_read == r.messages_decoded + r.messages_ignored + r.messages_lost
