@@ -25,8 +25,8 @@ import duckdb
 import posetrail
 from bench._machine import machine, record
 from ingest.writer import write_log
-from posetrail.batch import BatchOptions, run_batch
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.engines import BatchOptions, run_batch
+from posetrail.sim.shift import SimConfig, simulate_shift
 
 SECTION = "Batch reprocessing (bench/batch.py)"
 DAY_NS = 86_400 * 1_000_000_000

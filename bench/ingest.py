@@ -174,7 +174,7 @@ with tempfile.TemporaryDirectory() as out:
 
 def write_shift(hours: float, root: Path) -> None:
     from ingest.writer import write_log
-    from posetrail.simulate import SimConfig, simulate_shift
+    from posetrail.sim.shift import SimConfig, simulate_shift
 
     # ~6 s of robot motion per part plus 8–15 s gaps: ~190 parts per hour.
     shift = simulate_shift(SimConfig(n_parts=int(190 * hours), seed=1))

@@ -127,14 +127,15 @@ def _load_config(path: Path | None) -> CorrectConfig:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .batch import BatchOptions, print_batch_summary, run_batch
+    from .engines import BatchOptions, run_batch
+    from .summary import print_batch_summary
 
     config = _load_config(args.config)
     # Extra keyword options of process_log go here; they travel to every worker and
     # take part in the run key, so changing one reprocesses the logs.
     options: dict[str, object] = {}
     if args.program:
-        from .export import load_program_files
+        from .controllers import load_program_files
 
         options["extra_programs"] = load_program_files(args.program)
     opts = BatchOptions(
@@ -178,7 +179,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
 def _simulate(out: Path, encoding: str, n_parts: int, seed: int) -> tuple[Path, Path]:
     from ingest.writer import write_log
 
-    from .simulate import SimConfig, simulate_shift, write_truth
+    from .sim import SimConfig, simulate_shift, write_truth
 
     if n_parts < 1:
         raise UsageError(f"--parts must be at least 1, got {n_parts}")
@@ -212,7 +213,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_trace(args: argparse.Namespace) -> int:
-    from .trace import UnknownPartError, open_viewer, print_trace, trace_part
+    from .audit.trace import UnknownPartError, open_viewer, print_trace, trace_part
 
     try:
         result = trace_part(args.store, args.part_id, args.rrd)
@@ -238,7 +239,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
-    from .export import export_programs
+    from .controllers import export_programs
 
     if bool(args.part_ids) == bool(args.all):
         raise UsageError("export: give PART_ID... or --all (not both)")

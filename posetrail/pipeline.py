@@ -22,7 +22,7 @@ from ingest.schema import Role
 from replay import write_recording
 
 from . import __version__
-from .robotprog import ROBOT_PROGRAMS_DATASET, ProgramFiles, merge_programs
+from .controllers import ROBOT_PROGRAMS_DATASET, ProgramFiles, merge_programs
 from .store import KIND_RUN, open_store, safe_name
 
 log = logging.getLogger(__name__)

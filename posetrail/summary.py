@@ -1,22 +1,27 @@
-"""The one-screen summary printed after a run."""
+"""The one-screen summaries printed after a run and after a batch."""
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TextIO
 
 import pyarrow.compute as pc
 
 from correct.schema import Status
 
+from .engines.tasks import FAILED, PROCESSED, SKIPPED
+
 if TYPE_CHECKING:
     from ingest.reader import FileReport
 
-    from .batch import LogSummary
+    from .engines.batch import BatchResult
+    from .engines.tasks import LogSummary
     from .pipeline import LogOutcome
 
 _WORST = 8
+_DETAIL_LOGS = 20  # per-log lines in the batch summary before it only counts
 
 
 def accounting_line(name: str, sha256: str, r: FileReport | LogSummary) -> str:
@@ -70,3 +75,51 @@ def print_run_summary(outcomes: Sequence[LogOutcome], out: Path, seconds: float)
     for o in outcomes:
         if o.recording is not None:
             print(f"  recording    {o.recording}   (view: rerun {o.recording})")
+
+
+def print_batch_summary(result: BatchResult, out: str, stream: TextIO | None = None) -> None:
+    """The final summary on stdout: counts and rates, then the logs that were processed."""
+    w = stream if stream is not None else sys.stdout
+    n = len(result.logs)
+    secs = max(result.seconds, 1e-9)
+    done = result.count(PROCESSED)
+    w.write(
+        f"posetrail: {n} log(s), {result.n_parts} parts in {result.seconds:.2f} s: "
+        f"{done} processed, {result.count(SKIPPED)} skipped (already in the store), "
+        f"{result.count(FAILED)} failed; {n / secs:.2f} logs/s, {result.n_parts / secs:.1f} "
+        f"parts/s ({result.engine}, {result.jobs} job(s))\n"
+    )
+    processed = [s for s in result.logs if s.status == PROCESSED]
+    totals: dict[str, int] = {}
+    for s in processed:
+        for k, v in s.status_counts.items():
+            totals[k] = totals.get(k, 0) + v
+    for s in processed[:_DETAIL_LOGS]:
+        w.write(accounting_line(Path(s.source).name, s.sha256, s) + "\n")
+        for line in s.lost:
+            w.write(f"    lost {line}\n")
+        for note in s.warnings:
+            w.write(f"    note: {note}\n")
+    if len(processed) > _DETAIL_LOGS:
+        w.write(f"  ... and {len(processed) - _DETAIL_LOGS} more log(s) (see ingest/)\n")
+    if totals:
+        counts = ", ".join(f"{v} {k}" for k, v in totals.items() if v) or "none"
+        w.write(f"  parts: {counts}\n")
+    rows = [row for s in processed for row in s.not_ok]
+    if rows:
+        w.write("  not ok:\n")
+        for part_id, status, reason in rows[:_WORST]:
+            w.write(f"    {part_id:<24} {status:<20} {reason}\n")
+        n_bad = sum(v for k, v in totals.items() if k != Status.OK.value)
+        if n_bad > _WORST:
+            w.write(f"    ... and {n_bad - _WORST} more (see parts/)\n")
+    for s in result.failed:
+        w.write(f"  failed: {s.error}\n")
+    w.write(f"outputs in {out}/:\n")
+    for name in ("parts", "features", "programs", "path", "ingest"):
+        w.write(f"  {name + '/':<12} {out.rstrip('/')}/{name}\n")
+    recs = [s.recording for s in processed if s.recording]
+    for rec in recs[:_DETAIL_LOGS]:
+        w.write(f"  recording    {rec}   (view: rerun {rec})\n")
+    if len(recs) > _DETAIL_LOGS:
+        w.write(f"  ... and {len(recs) - _DETAIL_LOGS} more recording(s)\n")

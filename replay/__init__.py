@@ -1,9 +1,8 @@
 """Parquet / Arrow tables → rerun recordings; the only package that imports rerun.
 
 ``replay.recording`` (and with it rerun, a third of a second to import) is loaded on
-first use of one of its names, so that ``replay.columns``, ``replay.spc`` and
-``replay.errors`` stay cheap for the commands that chart, or search a store before
-they write a recording.
+first use of one of its names, so that ``replay.columns`` and ``replay.errors`` stay
+cheap for the commands that search a store before they write a recording.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ from ingest.reader import LogReader, read_log
 from ingest.schema import Role
 from ingest.writer import write_log
 from posetrail.pipeline import process_log
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.sim.shift import SimConfig, simulate_shift
 from posetrail.store import read_dataset
 
 

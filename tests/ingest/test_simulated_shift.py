@@ -9,7 +9,7 @@ import pytest
 from ingest.reader import read_log
 from ingest.schema import Role
 from ingest.writer import write_log
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.sim.shift import SimConfig, simulate_shift
 
 from .conftest import assert_tables_close
 

@@ -14,7 +14,7 @@ from correct.schema import Provenance
 from ingest.reader import read_log
 from ingest.schema import Role
 from ingest.writer import write_log
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.sim.shift import SimConfig, simulate_shift
 
 
 @pytest.fixture(scope="module")

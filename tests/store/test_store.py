@@ -20,7 +20,7 @@ import pytest
 from ingest.schema import Role
 from ingest.writer import write_log
 from posetrail.cli import main
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.sim.shift import SimConfig, simulate_shift
 from posetrail.store import (
     FAULT_ENV,
     open_store,

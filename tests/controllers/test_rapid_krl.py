@@ -10,9 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from correct.geometry import quat_normalize, quat_to_matrix, rot_x, rot_y, rot_z
-from posetrail.errors import UsageError
-from posetrail.export import export_stem
-from posetrail.robotprog import (
+from posetrail.controllers import (
     ProgramFileError,
     Waypoint,
     is_identifier,
@@ -24,6 +22,8 @@ from posetrail.robotprog import (
     write_krl,
     write_rapid,
 )
+from posetrail.controllers.export import export_stem
+from posetrail.errors import UsageError
 
 
 def _kuka_matrix(a_deg: float, b_deg: float, c_deg: float) -> np.ndarray:

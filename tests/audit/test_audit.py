@@ -13,9 +13,9 @@ import pytest
 
 from correct import schema
 from posetrail.audit import AuditReport, audit_store, render_html, write_html
+from posetrail.audit.spc import imr_limits
 from posetrail.cli import main
 from posetrail.config import load_config
-from replay.spc import imr_limits
 from tests.replay.builders import Tables, build_tables, part_row, sha_of, synthetic_log, write_store
 
 EVIL = "<script>alert(1)</script>"
@@ -89,7 +89,7 @@ def test_spc_catches_the_drift_and_not_the_stable_fixture(report: AuditReport) -
     stable = [c for (fixture, _), c in charts.items() if fixture == "F2"]
     assert len(stable) == 6
     assert not any(c.alarm for c in stable), [c.param.label for c in stable if c.alarm]
-    # The report's limits are exactly replay.spc's on the charted values, in order.
+    # The report's limits are exactly posetrail.audit.spc's on the charted values, in order.
     ref = imr_limits(drift.values)
     assert drift.limits == ref
     assert drift.values.size == 61  # 60 synthetic F1 parts + P-1; P-3 is degenerate

@@ -1,19 +1,4 @@
-"""The Parquet store: hive-partitioned datasets, one atomic commit per input log.
-
-Layout under the store root ``DIR`` (a local directory or ``s3://bucket/prefix``)::
-
-    DIR/parts/date=2025-12-06/fixture=FX-01/log=<key>/part-0.parquet   # also features,
-    DIR/ingest/log=<key>/part-0.parquet                                # programs, path
-    DIR/recordings/<name>-<sha12>.rrd
-    DIR/_commits/<key>.json          # the commit marker of one log, written last
-    DIR/_journal/<key>.<kind>.json   # a commit in flight (rolled forward on restart)
-    DIR/_staging/<txid>/...          # files being written, not yet part of the store
-    DIR/_lock                        # fcntl.flock: commits exclusive, reads shared
-
-``<key>`` is the first 16 hex digits of the log's sha256. Datasets with a ``part_seq``
-column are partitioned by the UTC date of the part's start and by its fixture; the
-others by log alone. Partition values come from untrusted log text, so they are
-sanitised (``partition_value``); the rows keep the original text.
+"""The atomic commit protocol: one commit per input log, crash-safe and idempotent.
 
 A commit (``Store.transaction``) writes every file of one log into ``_staging`` first.
 Then, holding the store lock, it writes a journal naming every move and deletion,
@@ -32,103 +17,43 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import fcntl
-import hashlib
 import json
 import logging
 import os
-import re
 import shutil
 import signal
 import tempfile
 import time
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any, Final
 
-import numpy as np
 import pyarrow as pa
 import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
 
-__all__ = [
-    "LOG_KEY",
-    "Manifest",
-    "Recovery",
-    "Store",
-    "Transaction",
-    "filesystem_from_uri",
-    "log_key",
-    "open_store",
-    "partition_value",
-    "read_dataset",
-    "safe_name",
-    "write_partition",
-]
+from .layout import (
+    COMMITS,
+    JOURNAL,
+    KIND_RUN,
+    LOCK,
+    MANIFEST_FORMAT,
+    REMOTE_STAGING_STALE_S,
+    STAGING,
+    log_key,
+    manifest_name,
+    safe_name,
+    split_partitions,
+    with_metadata,
+)
 
 log = logging.getLogger(__name__)
 
-LOG_KEY: Final = "log"
-DATE_KEY: Final = "date"
-FIXTURE_KEY: Final = "fixture"
-UNKNOWN: Final = "unknown"
-PART_FILE: Final = "part-0.parquet"
-COMMITS: Final = "_commits"
-JOURNAL: Final = "_journal"
-STAGING: Final = "_staging"
-LOCK: Final = "_lock"
-KIND_RUN: Final = "run"
-MANIFEST_FORMAT: Final = 1
-# On object storage there are no locks: staging older than this is presumed dead.
-REMOTE_STAGING_STALE_S: Final = 3600.0
-# Test hook: "apply:N" SIGKILLs the process after N moves of a commit (crash proof).
+
 FAULT_ENV: Final = "POSETRAIL_FAULT"
-
-_SAFE = re.compile(r"[^A-Za-z0-9._-]+")
-
-
-def safe_name(text: str, *, max_len: int = 80) -> str:
-    """A file-name-safe rendering of untrusted text (never empty, never dots only)."""
-    cleaned = _SAFE.sub("_", text).strip("._")[:max_len]
-    return cleaned or "unnamed"
-
-
-def partition_value(text: str | None) -> str:
-    """A hive partition value for untrusted text: safe characters only, never a path.
-
-    Text that had to be changed gets a short hash of the original, so distinct ids stay
-    distinct partitions (``../../etc`` → ``etc_<8 hex>``); clean ids stay readable.
-    """
-    if text is None:
-        return UNKNOWN
-    cleaned = safe_name(text, max_len=64)
-    if cleaned == text and text != UNKNOWN:
-        return cleaned
-    digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:8]
-    return f"{cleaned}_{digest}"
-
-
-def log_key(sha256: str) -> str:
-    if not re.fullmatch(r"[0-9a-f]{64}", sha256):
-        raise ValueError(f"not a sha256 hex digest: {sha256!r}")
-    return sha256[:16]
-
-
-def _utc_date(start_ns: int | None) -> str:
-    if start_ns is None:
-        return UNKNOWN
-    try:
-        return dt.datetime.fromtimestamp(start_ns // 1_000_000_000, tz=dt.UTC).date().isoformat()
-    except (OverflowError, OSError, ValueError):
-        return UNKNOWN
-
-
-def _with_metadata(table: pa.Table, metadata: Mapping[str, str]) -> pa.Table:
-    merged = dict(table.schema.metadata or {})
-    merged.update({k.encode(): v.encode() for k, v in metadata.items()})
-    return table.replace_schema_metadata(merged)
 
 
 def _fault(point: str, count: int) -> None:
@@ -178,10 +103,6 @@ class Recovery:
 
     def __bool__(self) -> bool:
         return bool(self.journals or self.staging or self.orphans)
-
-
-def _manifest_name(key: str, kind: str) -> str:
-    return f"{key}.json" if kind == KIND_RUN else f"{key}.{safe_name(kind)}.json"
 
 
 class Store:
@@ -285,7 +206,7 @@ class Store:
 
     # ------------------------------------------------------------------ commits
     def manifest(self, sha256: str, kind: str = KIND_RUN) -> Manifest | None:
-        data = self._read_json(f"{COMMITS}/{_manifest_name(log_key(sha256), kind)}")
+        data = self._read_json(f"{COMMITS}/{manifest_name(log_key(sha256), kind)}")
         return None if data is None else Manifest.from_json(data)
 
     def manifests(self) -> list[Manifest]:
@@ -560,8 +481,8 @@ class Transaction:
         """Stage one dataset of the log; rows with ``part_seq`` go by their part's date
         and fixture (from ``parts``), everything else by log alone. A dataset written in
         several pieces (a long log, segment by segment) numbers them: ``part-<piece>``."""
-        table = _with_metadata(table, self.metadata)
-        for rel, rows in _split(dataset, table, self.key, parts, f"part-{piece}.parquet"):
+        table = with_metadata(table, self.metadata)
+        for rel, rows in split_partitions(dataset, table, self.key, parts, f"part-{piece}.parquet"):
             if piece and rows.num_rows == 0:
                 continue  # later pieces add files only where they have rows
             target = f"{self.staging}/{rel}"
@@ -601,7 +522,7 @@ class Transaction:
     # ------------------------------------------------------------------ commit
     def commit(self, *, skip_if_current: bool = False) -> Manifest:
         store = self.store
-        manifest_path = f"{COMMITS}/{_manifest_name(self.key, self.kind)}"
+        manifest_path = f"{COMMITS}/{manifest_name(self.key, self.kind)}"
         journal_path = f"{JOURNAL}/{self.key}.{safe_name(self.kind)}.json"
         with store.lock():
             if store._exists(journal_path):  # an earlier commit of this log died midway
@@ -660,92 +581,3 @@ class Transaction:
         if self.store.local:
             with contextlib.suppress(OSError):
                 self.store.local_path(STAGING).rmdir()
-
-
-def _split(
-    dataset: str, table: pa.Table, key: str, parts: pa.Table | None, file: str = PART_FILE
-) -> list[tuple[str, pa.Table]]:
-    """(path relative to the root, rows) for each partition of one log's dataset."""
-    if parts is None or "part_seq" not in table.column_names:
-        return [(f"{dataset}/{LOG_KEY}={key}/{file}", table)]
-
-    def rel(label: str) -> str:
-        return f"{dataset}/{label}/{LOG_KEY}={key}/{file}"
-
-    unknown = f"{DATE_KEY}={UNKNOWN}/{FIXTURE_KEY}={UNKNOWN}"
-    if table.num_rows == 0:  # keeps the schema in the store even for an empty log
-        return [(rel(unknown), table)]
-    label_of: dict[int, str] = {}
-    for seq, start, fixture in zip(
-        parts.column("part_seq").to_pylist(),
-        parts.column("start_ns").to_pylist(),
-        parts.column("fixture_id").to_pylist(),
-        strict=True,
-    ):
-        label_of[seq] = f"{DATE_KEY}={_utc_date(start)}/{FIXTURE_KEY}={partition_value(fixture)}"
-    seqs = np.asarray(table.column("part_seq").to_numpy(zero_copy_only=False), dtype=np.int64)
-    uniq, inverse = np.unique(seqs, return_inverse=True)
-    labels = np.array([label_of.get(int(s), unknown) for s in uniq], dtype=object)
-    row_labels = labels[inverse]
-    out = []
-    for label in sorted(set(labels.tolist())):
-        mask = pa.array(row_labels == label)
-        out.append((rel(label), table.filter(mask)))
-    return out
-
-
-# ---------------------------------------------------------------------- module API
-def filesystem_from_uri(uri: str) -> tuple[pafs.FileSystem, str]:
-    """``pyarrow.fs.FileSystem.from_uri``, honouring ``AWS_ENDPOINT_URL_S3`` /
-    ``AWS_ENDPOINT_URL`` for ``s3://`` at call time (MinIO, Ceph, a test server):
-    Arrow itself reads them only once, when its S3 support starts."""
-    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
-    if uri.startswith("s3://") and endpoint and "?" not in uri:
-        scheme, _, host = endpoint.rpartition("://")
-        fs = pafs.S3FileSystem(
-            endpoint_override=host.rstrip("/"),
-            scheme=scheme or "https",
-            region=os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION"),
-        )
-        return fs, uri[len("s3://") :].rstrip("/")
-    fs, path = pafs.FileSystem.from_uri(uri)
-    return fs, path
-
-
-def open_store(location: str | os.PathLike[str] | Store) -> Store:
-    """A store at a local directory or a filesystem URI (``s3://bucket/prefix``)."""
-    if isinstance(location, Store):
-        return location
-    text = os.fspath(location)
-    if "://" in text:
-        fs, root = filesystem_from_uri(text)
-        return Store(fs, root, text)
-    return Store(pafs.LocalFileSystem(), str(Path(text).absolute()), text)
-
-
-def read_dataset(root: str | os.PathLike[str] | Store, dataset: str) -> pa.Table:
-    """Read one dataset of the store back, with its hive partition columns as strings.
-
-    Only committed logs are read (the files their commit markers name); a store written
-    by an older posetrail without markers is read from its directories.
-    """
-    return open_store(root).read_dataset(dataset)
-
-
-def write_partition(
-    root: Path, dataset: str, sha256: str, table: pa.Table, metadata: Mapping[str, str]
-) -> Path:
-    """Replace one log's partition of one dataset on its own (no date/fixture split).
-
-    Kept for single-table writers; logs go through ``Store.transaction``, which commits
-    all datasets of a log at once.
-    """
-    store = open_store(root)
-    with store.transaction(sha256, metadata=metadata, kind=f"table-{safe_name(dataset)}") as tx:
-        tx.add_table(dataset, table)
-    return root / dataset / f"{LOG_KEY}={log_key(sha256)}" / PART_FILE
-
-
-def committed_files(root: str | os.PathLike[str] | Store) -> Sequence[str]:
-    """Every file the store's commits name, relative to the root (for tests and tools)."""
-    return sorted({f for m in open_store(root).manifests() for f in m.all_files()})

@@ -8,7 +8,8 @@ from typing import Final
 
 import pyarrow.compute as pc
 
-from .store import LOG_KEY, Store
+from .commit import Store
+from .layout import LOG_KEY
 
 INGEST_COUNTS: Final = (
     "messages_read",

@@ -3,11 +3,11 @@
 ``posetrail export`` reads ``parts/``, ``programs/`` and (when present)
 ``robot_programs/`` of a store and writes, per part, an ABB RAPID module, a KUKA KRL
 ``.src``/``.dat`` pair or a CSV file with the corrected targets in ``{W}``. The texts
-come from :mod:`posetrail.robotprog`; this module selects parts, builds the provenance
-header, names the files and writes them atomically.
+come from the language modules beside this one; this module selects parts, builds the
+provenance header, names the files and writes them atomically.
 
 ``posetrail run --program FILE...`` reads RAPID / KRL files here
-(:func:`load_program_files`) into :data:`~posetrail.robotprog.ROBOT_PROGRAMS` rows,
+(:func:`load_program_files`) into :data:`~posetrail.controllers.model.ROBOT_PROGRAMS` rows,
 which the pipeline merges into each log's PROGRAM table and keeps in the store as
 ``robot_programs/`` — where export finds the RAPID configuration / external axes and
 the KRL Status / Turn again.
@@ -30,30 +30,24 @@ from typing import Any, Final
 
 import pyarrow as pa
 
-from . import __version__
-from .errors import UsageError
-from .robotprog import (
-    ANGLE_DECIMALS,
+from posetrail import __version__
+from posetrail.errors import UsageError
+from posetrail.store import read_dataset, safe_name
+
+from .csv import CSV_COLUMNS, FORMAT_CSV, write_csv
+from .krl import parse_krl, write_krl
+from .model import (
     FORMAT_KRL,
     FORMAT_RAPID,
-    POS_DECIMALS,
-    QUAT_DECIMALS,
     ROBOT_PROGRAMS_DATASET,
-    VALUE_DECIMALS,
     ProgramFileError,
     ProgramFiles,
     RobotProgram,
     Waypoint,
-    comment_lines,
-    kuka_abc_from_quat,
     make_identifier,
-    parse_krl,
-    parse_rapid,
     programs_table,
-    write_krl,
-    write_rapid,
 )
-from .store import read_dataset, safe_name
+from .rapid import parse_rapid, write_rapid
 
 __all__ = [
     "CSV_COLUMNS",
@@ -69,33 +63,9 @@ __all__ = [
     "select_parts",
 ]
 
-FORMAT_CSV: Final = "csv"
 FORMATS: Final = (FORMAT_RAPID, FORMAT_KRL, FORMAT_CSV)
 RAPID_SUFFIXES: Final = (".mod", ".modx", ".prg")
 KRL_SUFFIXES: Final = (".src", ".dat")
-
-CSV_COLUMNS: Final = (
-    "index",
-    "motion",
-    "x_mm",
-    "y_mm",
-    "z_mm",
-    "qw",
-    "qx",
-    "qy",
-    "qz",
-    "kuka_a_deg",
-    "kuka_b_deg",
-    "kuka_c_deg",
-    "speed_mm_s",
-    "laser_power_w",
-    "nominal_x_mm",
-    "nominal_y_mm",
-    "nominal_z_mm",
-    "part_id",
-    "part_seq",
-    "program_id",
-)
 
 _STEM_HASH_HEX = 8
 
@@ -130,7 +100,7 @@ def load_program_files(paths: Sequence[Path]) -> ProgramFiles:
     its ``.dat`` beside it; either may be named) into ``ROBOT_PROGRAMS`` rows, with
     the digest of the files' contents (which makes the batch run key change with them).
 
-    Raises :class:`~posetrail.robotprog.ProgramFileError` (a usage error) for a
+    Raises :class:`~posetrail.controllers.ProgramFileError` (a usage error) for a
     missing, unknown or malformed file, naming the file and line, and
     :class:`~posetrail.errors.UsageError` when two files define the same program id.
     """
@@ -260,37 +230,6 @@ def provenance_lines(item: ExportedPart) -> list[str]:
     ]
 
 
-def _csv_text(item: ExportedPart) -> str:
-    buf = io.StringIO()
-    for line in comment_lines(provenance_lines(item), "#"):
-        buf.write(line + "\n")
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(CSV_COLUMNS)
-    for wp, row in zip(item.waypoints, item.rows, strict=True):
-        a, b, c = kuka_abc_from_quat(wp.quat_wxyz)
-
-        def num(v: float, d: int) -> str:
-            text = f"{v:.{d}f}"
-            return text.lstrip("-") if float(text) == 0.0 else text
-
-        writer.writerow(
-            [
-                row["index"],
-                wp.motion,
-                *(num(v, POS_DECIMALS) for v in (wp.x_mm, wp.y_mm, wp.z_mm)),
-                *(num(v, QUAT_DECIMALS) for v in wp.quat_wxyz),
-                *(num(float(v), ANGLE_DECIMALS) for v in (a, b, c)),
-                num(wp.speed_mm_s, VALUE_DECIMALS),
-                num(wp.laser_power_w, VALUE_DECIMALS),
-                *(num(float(row[f"nominal_{k}_mm"]), POS_DECIMALS) for k in "xyz"),
-                row["part_id"],
-                row["part_seq"],
-                row["program_id"],
-            ]
-        )
-    return buf.getvalue()
-
-
 def render(item: ExportedPart, fmt: str) -> dict[str, str]:
     """File name → text of one part's program in ``fmt`` (deterministic)."""
     header = provenance_lines(item)
@@ -301,7 +240,7 @@ def render(item: ExportedPart, fmt: str) -> dict[str, str]:
         src, dat = write_krl(item.stem, program_id, item.waypoints, header)
         return {f"{item.stem}.src": src, f"{item.stem}.dat": dat}
     if fmt == FORMAT_CSV:
-        return {f"{item.stem}.csv": _csv_text(item)}
+        return {f"{item.stem}.csv": write_csv(item.waypoints, item.rows, header)}
     raise UsageError(f"unknown export format {fmt!r}; expected one of {', '.join(FORMATS)}")
 
 

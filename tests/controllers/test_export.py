@@ -20,9 +20,7 @@ from correct.geometry import quat_normalize
 from ingest.schema import Role
 from ingest.writer import write_log
 from posetrail.cli import main
-from posetrail.errors import UsageError
-from posetrail.export import CSV_COLUMNS, ExportedPart, export_stem, load_program_files, render
-from posetrail.robotprog import (
+from posetrail.controllers import (
     Waypoint,
     make_identifier,
     parse_krl,
@@ -31,7 +29,15 @@ from posetrail.robotprog import (
     write_krl,
     write_rapid,
 )
-from posetrail.simulate import SimConfig, simulate_shift
+from posetrail.controllers.export import (
+    CSV_COLUMNS,
+    ExportedPart,
+    export_stem,
+    load_program_files,
+    render,
+)
+from posetrail.errors import UsageError
+from posetrail.sim.shift import SimConfig, simulate_shift
 from posetrail.store import read_dataset
 
 GOLDEN = Path(__file__).parent / "golden"

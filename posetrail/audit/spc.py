@@ -19,7 +19,7 @@ from typing import Final
 import numpy as np
 import numpy.typing as npt
 
-from replay.errors import ReplayError
+from posetrail.errors import PosetrailError
 
 F64 = npt.NDArray[np.float64]
 Mask = npt.NDArray[np.bool_]
@@ -35,7 +35,7 @@ EWMA_LAMBDA: Final = 0.2
 EWMA_L: Final = 3.0
 
 
-class SpcError(ReplayError):
+class SpcError(PosetrailError):
     """A series cannot be charted as given."""
 
 

@@ -15,10 +15,10 @@ from pathlib import Path
 import pyarrow as pa
 import pytest
 
-from posetrail.batch import expand_inputs
 from posetrail.cli import main
+from posetrail.engines import expand_inputs
 from posetrail.store import filesystem_from_uri, read_dataset
-from tests.cli.test_store import DATASETS, snapshot, write_shift
+from tests.store.test_store import DATASETS, snapshot, write_shift
 
 README = Path(__file__).resolve().parents[2] / "README.md"
 

@@ -33,12 +33,10 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
+from posetrail import __version__
+from posetrail.errors import PosetrailError, UsageError
+from posetrail.store import INGEST_COUNTS, LOG_KEY, Store, open_store, read_ingest, safe_name
 from replay.columns import REQUIRED_COLUMNS
-
-from . import __version__
-from .errors import PosetrailError, UsageError
-from .lineage import INGEST_COUNTS, read_ingest
-from .store import LOG_KEY, Store, open_store, safe_name
 
 _DETAIL_DATASETS: Final = ("features", "programs", "path")
 _STORE_PARTITIONS: Final = ("date", "fixture")  # hive keys besides the log

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from ingest.schema import SCHEMAS, Role
-from posetrail.simulate import (
+from posetrail.sim.shift import (
     TRUTH,
     Shift,
     SimConfig,

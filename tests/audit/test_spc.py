@@ -1,4 +1,4 @@
-"""replay.spc against hand-computed examples, a planted drift and a stable series."""
+"""posetrail.audit.spc against hand-computed examples, a planted drift and a stable series."""
 
 from __future__ import annotations
 
@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from replay.spc import SpcError, capability, ewma, imr_limits, moving_range, western_electric
+from posetrail.audit.spc import (
+    SpcError,
+    capability,
+    ewma,
+    imr_limits,
+    moving_range,
+    western_electric,
+)
 
 
 def test_imr_limits_hand_computed() -> None:

@@ -15,9 +15,9 @@ import pytest
 from rerun.chunk import RrdReader
 
 from correct import schema
-from posetrail import trace as trace_mod
+from posetrail.audit import trace as trace_mod
+from posetrail.audit.trace import UnknownPartError, closest_part_ids, find_part, trace_part
 from posetrail.cli import main
-from posetrail.trace import UnknownPartError, closest_part_ids, find_part, trace_part
 from replay import part_entity_path
 from tests.replay.builders import (
     Tables,
