@@ -38,7 +38,7 @@ class TableSchemaError(CorrectError, ValueError):
 
 
 class ConfigError(CorrectError, ValueError):
-    """A :class:`correct.pipeline.CorrectConfig` value is out of range."""
+    """A :class:`correct.config.CorrectConfig` value is out of range."""
 
     def __init__(self, option: str, value: object, requirement: str) -> None:
         self.option = option
