@@ -1,0 +1,552 @@
+"""The TF tree of a log, with tf2's lookup semantics, column-wise over the TRANSFORMS table.
+
+Every row of the canonical ``TRANSFORMS`` table (mm, quaternion ``qw, qx, qy, qz``) feeds
+one tree. A row ``(parent_frame, child_frame, x…qz)`` is ``T_parent_child``:
+``p_parent = R · p_child + t``, as in tf2. A link (parent, child) published on a topic
+ending in ``tf_static``, or published exactly once in the log, is static and holds at
+every time; other links are dynamic and are interpolated at a query time between their
+two neighbouring samples by ``log_time_ns`` (linear in translation, slerp in rotation
+along the shorter arc). A time outside a dynamic link's samples gives no sample: tf2
+calls extrapolation an error, so lookups return a validity mask instead of guessing.
+
+Rules where tf2's own behaviour decides (shared/notes/cell-logs.md):
+
+- A frame has one parent. A frame published under two parents cannot be resolved
+  without guessing; it is listed in :attr:`TfTree.conflicts` and any lookup that walks
+  through it raises :class:`~ingest.errors.FrameConflictError`. Frames elsewhere in the
+  log are unaffected, so one stray publisher does not stop a cell's TCP.
+- A static link published several times on ``tf_static`` keeps its newest value (tf2's
+  static cache is overwritten). A link that also appears on another topic stays static.
+- Two samples of a dynamic link at the same ``log_time`` keep the first (tf2 ignores
+  ``TF_REPEATED_DATA``); the dropped rows are counted in :attr:`Link.repeated`.
+- Rows with a non-finite value or a zero quaternion are dropped (tf2 rejects
+  ``TF_NAN_INPUT``) and counted in :attr:`Link.rejected`; quaternions are renormalised.
+- An all-static chain gives one constant pose: :meth:`TfTree.lookup` is valid at every
+  time, :meth:`TfTree.sample_times` gives a single time (the newest ``log_time`` among
+  the chain's links, when the whole chain is first known) and :meth:`TfTree.static_pose`
+  returns it. ``world == target`` is the identity with no sample times.
+
+Everything per sample is numpy over arrays: one ``searchsorted`` per dynamic link, then
+batched slerp and quaternion products over chunks that stay in cache. Python loops run
+per link and per chunk only.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from ingest.errors import (
+    DynamicChainError,
+    FrameConflictError,
+    FrameCycleError,
+    FrameNotConnectedError,
+)
+
+__all__ = [
+    "STATIC_TOPIC_SUFFIX",
+    "Chain",
+    "Link",
+    "LinkKind",
+    "Pose",
+    "Poses",
+    "Samples",
+    "Step",
+    "TfTree",
+    "Tree",
+]
+
+F64 = npt.NDArray[np.float64]
+I64 = npt.NDArray[np.int64]
+Bool = npt.NDArray[np.bool_]
+
+STATIC_TOPIC_SUFFIX = "tf_static"
+_VALUES = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
+_COLUMNS = ("log_time_ns", "parent_frame", "child_frame", *_VALUES, "topic")
+_CHUNK = 1 << 13  # samples per pass: 64 kB temporaries stay in cache and off mmap
+_ARGSORT_LINKS = 32  # above this many links, one argsort beats a mask per link
+_TINY_ANGLE = 1e-9  # below this half-angle slerp's weights are the lerp weights to 1e-18
+
+# A pose as seven component arrays (x, y, z in mm, qw, qx, qy, qz), 0-d for a constant.
+_P = tuple[F64, F64, F64, F64, F64, F64, F64]
+
+
+class LinkKind(StrEnum):
+    STATIC = "static"
+    DYNAMIC = "dynamic"
+
+
+@dataclass(frozen=True)
+class Link:
+    """One (parent, child) link of the tree, as ``posetrail inspect`` prints it."""
+
+    parent: str
+    child: str
+    kind: LinkKind
+    samples: int  # rows kept (1 for a static link)
+    published: int  # rows in the log
+    repeated: int  # dynamic rows dropped: same log_time as an earlier row
+    rejected: int  # rows dropped: non-finite value or zero quaternion
+    first_ns: int
+    last_ns: int
+
+    @property
+    def rate_hz(self) -> float | None:
+        """Mean sample rate of a dynamic link; None for a static one or a single instant."""
+        span = self.last_ns - self.first_ns
+        if self.kind is LinkKind.STATIC or span <= 0:
+            return None
+        return (self.samples - 1) * 1e9 / span
+
+
+class Tree(NamedTuple):
+    """A connected tree of frames: its root, then every frame breadth-first (root first)."""
+
+    root: str
+    frames: tuple[str, ...]
+
+
+class Step(NamedTuple):
+    """One link of a chain; ``inverted`` when walked child → parent (up from world)."""
+
+    parent: str
+    child: str
+    inverted: bool
+    kind: LinkKind
+
+
+@dataclass(frozen=True)
+class Chain:
+    """``T_world_target = S1 · S2 · … · Sk`` over ``steps``, through ``ancestor``."""
+
+    world: str
+    target: str
+    ancestor: str
+    steps: tuple[Step, ...]
+
+    @property
+    def nearest_dynamic(self) -> Step | None:
+        """The dynamic link nearest ``target``: its log_times are the chain's samples."""
+        return next((s for s in reversed(self.steps) if s.kind is LinkKind.DYNAMIC), None)
+
+
+class Poses(NamedTuple):
+    """Lookup results; rows where ``valid`` is False are NaN."""
+
+    valid: Bool  # (n,)
+    xyz_mm: F64  # (n, 3)
+    quat_wxyz: F64  # (n, 4)
+
+
+class Samples(NamedTuple):
+    """The valid samples of a chain at its sample times."""
+
+    t_ns: I64  # (n,) log_time_ns
+    xyz_mm: F64  # (n, 3)
+    quat_wxyz: F64  # (n, 4)
+
+
+class Pose(NamedTuple):
+    xyz_mm: F64  # (3,)
+    quat_wxyz: F64  # (4,)
+
+
+@dataclass(frozen=True)
+class _Data:
+    times: I64  # (m,) strictly increasing log_time_ns
+    v: F64  # (7, m): x, y, z, qw, qx, qy, qz, each row contiguous
+
+
+class _Dyn(NamedTuple):
+    data: _Data
+    inverted: bool
+
+
+class TfTree:
+    """The TF tree of one log. Build with :meth:`from_table`."""
+
+    def __init__(
+        self,
+        links: dict[tuple[str, str], Link],
+        data: dict[tuple[str, str], _Data],
+    ) -> None:
+        self._links = links
+        self._data = data
+        by_child: dict[str, list[Link]] = defaultdict(list)
+        for link in links.values():
+            by_child[link.child].append(link)
+        self._parent = {c: ls[0] for c, ls in by_child.items() if len(ls) == 1}
+        self._conflicts = {
+            c: tuple(sorted((lk.parent, lk.published) for lk in ls))
+            for c, ls in by_child.items()
+            if len(ls) > 1
+        }
+        self._frames = frozenset(f for key in links for f in key)
+
+    # --- building -----------------------------------------------------------------
+
+    @classmethod
+    def from_table(cls, transforms: pa.Table) -> TfTree:
+        """Group a TRANSFORMS table (ingest.schema) into links, sorted by log_time."""
+        missing = [c for c in _COLUMNS if c not in transforms.column_names]
+        if missing:
+            raise ValueError(
+                f"transforms table lacks column(s) {missing}; has {transforms.column_names}"
+            )
+        if transforms.num_rows == 0:
+            return cls({}, {})
+        pcode, pnames = _codes(transforms.column("parent_frame"))
+        ccode, cnames = _codes(transforms.column("child_frame"))
+        key = pcode * len(cnames) + ccode
+        on_static = _np(pc.ends_with(transforms.column("topic"), STATIC_TOPIC_SUFFIX)).astype(
+            np.bool_, copy=False
+        )
+        log_time = _np(transforms.column("log_time_ns")).astype(np.int64, copy=False)
+        values = [_np(transforms.column(c)).astype(np.float64, copy=False) for c in _VALUES]
+        links: dict[tuple[str, str], Link] = {}
+        data: dict[tuple[str, str], _Data] = {}
+        for kv, rows in _group(key, len(pnames) * len(cnames)):
+            name = (pnames[kv // len(cnames)], cnames[kv % len(cnames)])
+            built = _build(name, rows, log_time, on_static, values)
+            if built is not None:
+                links[name], data[name] = built
+        return cls(dict(sorted(links.items())), data)
+
+    # --- structure ----------------------------------------------------------------
+
+    @property
+    def frames(self) -> tuple[str, ...]:
+        return tuple(sorted(self._frames))
+
+    @property
+    def links(self) -> tuple[Link, ...]:
+        return tuple(self._links.values())
+
+    @property
+    def conflicts(self) -> dict[str, tuple[tuple[str, int], ...]]:
+        """Frames with more than one parent: frame → ((parent, rows published), …)."""
+        return dict(self._conflicts)
+
+    def trees(self) -> list[Tree]:
+        """Every connected tree, by root name. A conflicted frame heads its own tree."""
+        children: dict[str, list[str]] = defaultdict(list)
+        for child, link in self._parent.items():
+            children[link.parent].append(child)
+        roots = sorted(f for f in self._frames if f not in self._parent)
+        seen: set[str] = set()
+        out: list[Tree] = []
+        # Frames on a cycle have no root; they are picked up, smallest name first, last.
+        for root in [*roots, *sorted(self._frames)]:
+            if root in seen:
+                continue
+            order, queue = [], [root]
+            seen.add(root)
+            while queue:
+                f = queue.pop(0)
+                order.append(f)
+                for c in sorted(children[f]):
+                    if c not in seen:
+                        seen.add(c)
+                        queue.append(c)
+            out.append(Tree(root, tuple(order)))
+        return out
+
+    def chain(self, world: str, target: str) -> Chain:
+        """The links from ``world`` to ``target`` through their common ancestor."""
+        for frame in (world, target):
+            if frame not in self._frames:
+                what = "the world frame" if frame == world else "the target frame"
+                raise FrameNotConnectedError(
+                    frame, world, self._summary(), f"({what}) is not in the TF tree"
+                )
+        up_w, up_t = self._up(world), self._up(target)
+        if up_w[-1] != up_t[-1]:
+            raise FrameNotConnectedError(
+                target,
+                world,
+                self._summary(),
+                f"is not connected to world frame '{world}': it hangs below '{up_t[-1]}', "
+                f"the world frame below '{up_w[-1]}'",
+            )
+        at_w = {f: i for i, f in enumerate(up_w)}
+        j = next(k for k, f in enumerate(up_t) if f in at_w)
+        i = at_w[up_t[j]]
+        steps = [
+            Step(up_w[k + 1], up_w[k], True, self._links[up_w[k + 1], up_w[k]].kind)
+            for k in range(i)
+        ]
+        steps += [
+            Step(up_t[k], up_t[k - 1], False, self._links[up_t[k], up_t[k - 1]].kind)
+            for k in range(j, 0, -1)
+        ]
+        return Chain(world, target, up_t[j], tuple(steps))
+
+    # --- lookups ------------------------------------------------------------------
+
+    def lookup(self, world: str, target: str, t_ns: npt.ArrayLike) -> Poses:
+        """``T_world_target`` at each time; ``valid`` is False outside a dynamic link."""
+        t = np.asarray(t_ns)
+        if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
+            raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
+        return self._evaluate(self.chain(world, target), t.astype(np.int64, copy=False), None)
+
+    def sample_times(self, world: str, target: str) -> I64:
+        """The log_times of the dynamic link nearest ``target`` (see the module notes)."""
+        chain = self.chain(world, target)
+        near = chain.nearest_dynamic
+        if near is not None:
+            return self._data[near.parent, near.child].times.copy()
+        if not chain.steps:
+            return np.empty(0, np.int64)
+        return np.array([max(self._links[s.parent, s.child].last_ns for s in chain.steps)])
+
+    def samples(self, world: str, target: str) -> Samples:
+        """``T_world_target`` at :meth:`sample_times`, only where every link has data."""
+        chain = self.chain(world, target)
+        near = chain.nearest_dynamic
+        exact = None if near is None else self._data[near.parent, near.child]
+        t = self.sample_times(world, target)
+        poses = self._evaluate(chain, t, exact)
+        if poses.valid.all():
+            return Samples(t, poses.xyz_mm, poses.quat_wxyz)
+        ok = poses.valid
+        return Samples(t[ok], poses.xyz_mm[ok], poses.quat_wxyz[ok])
+
+    def static_pose(self, world: str, target: str) -> Pose:
+        """The constant ``T_world_target`` of an all-static chain (e.g. ``T_W_O``)."""
+        chain = self.chain(world, target)
+        near = chain.nearest_dynamic
+        if near is not None:
+            raise DynamicChainError(world, target, (near.parent, near.child))
+        poses = self._evaluate(chain, np.zeros(1, np.int64), None)
+        return Pose(poses.xyz_mm[0], poses.quat_wxyz[0])
+
+    # --- internals ----------------------------------------------------------------
+
+    def _up(self, frame: str) -> list[str]:
+        """``frame``, its parent, … up to its root."""
+        path, seen = [frame], {frame}
+        while True:
+            f = path[-1]
+            if f in self._conflicts:
+                raise FrameConflictError(f, list(self._conflicts[f]))
+            link = self._parent.get(f)
+            if link is None:
+                return path
+            if link.parent in seen:
+                cycle = [*path[path.index(link.parent) :], link.parent]
+                raise FrameCycleError(cycle[::-1])  # parent → child order, as links read
+            path.append(link.parent)
+            seen.add(link.parent)
+
+    def _summary(self) -> list[tuple[str, tuple[str, ...]]]:
+        return [(t.root, t.frames) for t in self.trees()]
+
+    def _evaluate(self, chain: Chain, t: I64, exact: _Data | None) -> Poses:
+        """Compose the chain at ``t``; ``exact`` is a link whose own times ``t`` are."""
+        plan: list[_P | _Dyn] = []
+        for step in chain.steps:
+            d = self._data[step.parent, step.child]
+            if step.kind is LinkKind.DYNAMIC:
+                plan.append(_Dyn(d, step.inverted))
+                continue
+            p = _const(d.v[:, 0])
+            p = _inv(p) if step.inverted else p
+            last = plan[-1] if plan else None
+            if last is None or isinstance(last, _Dyn):
+                plan.append(p)
+            else:  # consecutive static links fold into one constant before any batch work
+                plan[-1] = _mul(last, p)
+        n = len(t)
+        out = np.empty((7, n))
+        valid = np.ones(n, np.bool_)
+        for s in range(0, n, _CHUNK):
+            tc, ok = t[s : s + _CHUNK], valid[s : s + _CHUNK]
+            acc: _P | None = None
+            for item in plan:
+                if isinstance(item, _Dyn):
+                    if item.data is exact:
+                        p = _rows(item.data.v[:, s : s + _CHUNK])
+                    else:
+                        p, inside = _interp(item.data, tc)
+                        ok &= inside
+                    p = _inv(p) if item.inverted else p
+                else:
+                    p = item
+                acc = p if acc is None else _mul(acc, p)
+            acc = _const(np.array([0.0, 0, 0, 1, 0, 0, 0])) if acc is None else acc
+            for j in range(7):
+                out[j, s : s + _CHUNK] = acc[j]
+        out[:, ~valid] = np.nan
+        return Poses(valid, np.ascontiguousarray(out[:3].T), np.ascontiguousarray(out[3:].T))
+
+
+# --- building helpers ---------------------------------------------------------------
+
+
+def _np(col: pa.ChunkedArray | pa.Array) -> npt.NDArray[np.generic]:
+    if isinstance(col, pa.ChunkedArray):
+        col = col.combine_chunks() if col.num_chunks != 1 else col.chunk(0)
+    out: npt.NDArray[np.generic] = col.to_numpy(zero_copy_only=False)
+    return out
+
+
+def _codes(col: pa.ChunkedArray) -> tuple[I64, list[str]]:
+    """Integer codes of a string column and the names they index (one dictionary)."""
+    if not pa.types.is_dictionary(col.type):
+        col = pc.dictionary_encode(col)
+    col = pa.table({"c": col}).unify_dictionaries().column("c")
+    names: list[str] = col.chunk(0).dictionary.to_pylist()
+    codes = np.concatenate([c.indices.to_numpy(zero_copy_only=False) for c in col.chunks])
+    return codes.astype(np.int64, copy=False), names
+
+
+def _group(key: I64, span: int) -> list[tuple[int, I64]]:
+    """(key value, row indices in table order) for each distinct key."""
+    if span <= 1 << 24:
+        present = np.flatnonzero(np.bincount(key, minlength=span))
+    else:
+        present = np.unique(key)
+    if len(present) <= _ARGSORT_LINKS:
+        return [(int(k), np.flatnonzero(key == k)) for k in present]
+    order = np.argsort(key, kind="stable")
+    bounds = np.flatnonzero(np.diff(key[order])) + 1
+    return [(int(key[r[0]]), r) for r in np.split(order, bounds)]
+
+
+def _build(
+    name: tuple[str, str],
+    rows: I64,
+    log_time: I64,
+    on_static: Bool,
+    values: list[F64],
+) -> tuple[Link, _Data] | None:
+    published = len(rows)
+    t = log_time[rows]
+    if not (t[1:] >= t[:-1]).all():
+        order = np.argsort(t, kind="stable")
+        rows, t = rows[order], t[order]
+    v = np.empty((7, len(rows)))
+    for j, col in enumerate(values):
+        np.take(col, rows, out=v[j])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        v[3:] /= np.sqrt(np.einsum("ij,ij->j", v[3:], v[3:]))
+    good = np.isfinite(v).all(axis=0)
+    rejected = published - int(good.sum())
+    if rejected:
+        rows, t, v = rows[good], t[good], v[:, good]
+    if len(rows) == 0:
+        return None
+    static = on_static[rows]
+    repeated = 0
+    if static.any() or published == 1:
+        kind = LinkKind.STATIC
+        keep = np.flatnonzero(static)[-1:] if static.any() else np.array([0])
+        t, v = t[keep], v[:, keep]
+    else:
+        kind = LinkKind.DYNAMIC
+        first = np.ones(len(t), np.bool_)
+        np.not_equal(t[1:], t[:-1], out=first[1:])
+        repeated = len(t) - int(first.sum())
+        if repeated:
+            t, v = t[first], v[:, first]
+    link = Link(
+        *name,
+        kind=kind,
+        samples=len(t),
+        published=published,
+        repeated=repeated,
+        rejected=rejected,
+        first_ns=int(t[0]),
+        last_ns=int(t[-1]),
+    )
+    return link, _Data(np.ascontiguousarray(t), np.ascontiguousarray(v))
+
+
+# --- batched rigid-body algebra (components, scalar-first quaternions) -----------------
+
+
+def _const(v: F64) -> _P:
+    return _rows(v.reshape(7, 1))
+
+
+def _rows(v: F64) -> _P:
+    return (v[0], v[1], v[2], v[3], v[4], v[5], v[6])
+
+
+def _rotate(w: F64, x: F64, y: F64, z: F64, vx: F64, vy: F64, vz: F64) -> tuple[F64, F64, F64]:
+    """``R(q) · v`` as ``v + w·t + u × t`` with ``t = 2 u × v`` (u the vector part)."""
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return (
+        vx + w * tx + (y * tz - z * ty),
+        vy + w * ty + (z * tx - x * tz),
+        vz + w * tz + (x * ty - y * tx),
+    )
+
+
+def _mul(a: _P, b: _P) -> _P:
+    """``T_a · T_b``: rotation ``q_a ⊗ q_b`` (Hamilton), translation ``R_a t_b + t_a``."""
+    ax, ay, az, aw, ai, aj, ak = a
+    bx, by, bz, bw, bi, bj, bk = b
+    rx, ry, rz = _rotate(aw, ai, aj, ak, bx, by, bz)
+    return (
+        rx + ax,
+        ry + ay,
+        rz + az,
+        aw * bw - ai * bi - aj * bj - ak * bk,
+        aw * bi + ai * bw + aj * bk - ak * bj,
+        aw * bj - ai * bk + aj * bw + ak * bi,
+        aw * bk + ai * bj - aj * bi + ak * bw,
+    )
+
+
+def _inv(a: _P) -> _P:
+    """``T⁻¹ = (q*, −R(q*) t)``."""
+    x, y, z, w, i, j, k = a
+    rx, ry, rz = _rotate(w, -i, -j, -k, x, y, z)
+    return (-rx, -ry, -rz, w, -i, -j, -k)
+
+
+def _interp(d: _Data, t: I64) -> tuple[_P, Bool]:
+    """A dynamic link at ``t``: lerp + slerp between the neighbouring samples, and
+    whether ``t`` lies within the link's samples."""
+    times = d.times
+    m = len(times)
+    inside = (t >= times[0]) & (t <= times[-1])
+    if m == 1:
+        return _const(d.v[:, 0]), inside
+    i = np.searchsorted(times, t, side="right") - 1
+    np.clip(i, 0, m - 2, out=i)
+    t0 = times[i]
+    a = (t - t0) / (times[i + 1] - t0)
+    x0, y0, z0, w0, i0, j0, k0 = d.v[:, i]
+    x1, y1, z1, w1, i1, j1, k1 = d.v[:, i + 1]
+    dot = w0 * w1 + i0 * i1 + j0 * j1 + k0 * k1
+    # q and −q are one rotation: flip the far neighbour so slerp takes the shorter arc.
+    sign = np.copysign(1.0, dot)
+    # θ from arccos loses digits near 0, but sin(aθ)/sin(θ) ≈ a·(1 + (1−a²)θ²/6) hardly
+    # depends on θ there, so the weights stay exact to rounding.
+    theta = np.arccos(np.minimum(np.abs(dot), 1.0))
+    small = theta < _TINY_ANGLE
+    sin_t = np.where(small, 1.0, np.sin(theta))
+    s0 = np.where(small, 1.0 - a, np.sin((1.0 - a) * theta) / sin_t)
+    s1 = np.where(small, a, np.sin(a * theta) / sin_t) * sign
+    pose = (
+        x0 + a * (x1 - x0),
+        y0 + a * (y1 - y0),
+        z0 + a * (z1 - z0),
+        s0 * w0 + s1 * w1,
+        s0 * i0 + s1 * i1,
+        s0 * j0 + s1 * j1,
+        s0 * k0 + s1 * k1,
+    )
+    return pose, inside

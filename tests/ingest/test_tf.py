@@ -1,0 +1,442 @@
+"""The TF tree against an independent reference: scipy's Rotation and Slerp (tests only)."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pyarrow as pa
+import pytest
+from scipy.spatial.transform import Rotation, Slerp
+
+from ingest import tf as tfmod
+from ingest.errors import (
+    DynamicChainError,
+    FrameConflictError,
+    FrameCycleError,
+    FrameNotConnectedError,
+    IngestError,
+)
+from ingest.schema import TRANSFORMS
+from ingest.tf import LinkKind, TfTree
+
+T0 = 1_765_000_000_000_000_000
+XYZ_TOL = 1e-9  # mm
+Q_TOL = 1e-12
+
+
+def quats(rng: np.random.Generator, n: int) -> np.ndarray:
+    q = rng.normal(size=(n, 4))
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def rows(
+    parent: str,
+    child: str,
+    t: np.ndarray,
+    xyz: np.ndarray,
+    q: np.ndarray,
+    topic: str = "/tf",
+) -> pa.Table:
+    t = np.asarray(t, np.int64)
+    xyz = np.broadcast_to(np.asarray(xyz, float), (len(t), 3))
+    q = np.broadcast_to(np.asarray(q, float), (len(t), 4))
+    cols = {
+        "log_time_ns": t,
+        "stamp_ns": t,
+        "parent_frame": [parent] * len(t),
+        "child_frame": [child] * len(t),
+        "x_mm": xyz[:, 0],
+        "y_mm": xyz[:, 1],
+        "z_mm": xyz[:, 2],
+        "qw": q[:, 0],
+        "qx": q[:, 1],
+        "qy": q[:, 2],
+        "qz": q[:, 3],
+        "topic": [topic] * len(t),
+    }
+    return pa.table(cols, schema=TRANSFORMS)
+
+
+class Ref:
+    """One link evaluated with numpy interp + scipy Slerp, times relative to T0."""
+
+    def __init__(self, t: np.ndarray, xyz: np.ndarray, q: np.ndarray) -> None:
+        self.t = (np.asarray(t, np.int64) - T0).astype(float)
+        self.xyz = np.broadcast_to(np.asarray(xyz, float), (len(t), 3))
+        self.rot = Rotation.from_quat(np.broadcast_to(q, (len(t), 4)), scalar_first=True)
+
+    def at(self, tq: np.ndarray) -> tuple[np.ndarray, Rotation]:
+        if len(self.t) == 1:
+            n = len(tq)
+            return np.repeat(self.xyz, n, axis=0), Rotation.concatenate([self.rot] * n)
+        tr = (np.asarray(tq, np.int64) - T0).astype(float)
+        xyz = np.column_stack([np.interp(tr, self.t, self.xyz[:, k]) for k in range(3)])
+        return xyz, Slerp(self.t, self.rot)(tr)
+
+
+def compose(a: tuple[np.ndarray, Rotation], b: tuple[np.ndarray, Rotation]):
+    return a[0] + a[1].apply(b[0]), a[1] * b[1]
+
+
+def invert(a: tuple[np.ndarray, Rotation]):
+    r = a[1].inv()
+    return -r.apply(a[0]), r
+
+
+def assert_pose(xyz: np.ndarray, quat: np.ndarray, ref: tuple[np.ndarray, Rotation]) -> None:
+    np.testing.assert_allclose(xyz, ref[0], rtol=0, atol=XYZ_TOL)
+    q_ref = ref[1].as_quat(scalar_first=True).reshape(-1, 4)
+    # q and −q are the same rotation: compare with the sign that matches.
+    sign = np.where(np.sum(quat * q_ref, axis=1) < 0, -1.0, 1.0)[:, None]
+    np.testing.assert_allclose(quat, q_ref * sign, rtol=0, atol=Q_TOL)
+    np.testing.assert_allclose(np.linalg.norm(quat, axis=1), 1.0, rtol=0, atol=Q_TOL)
+
+
+def moving(rng: np.random.Generator, n: int, t_start: int, dt: int, jitter: bool = True):
+    t = T0 + t_start + np.arange(n, dtype=np.int64) * dt
+    if jitter:
+        t = t + rng.integers(0, dt // 3, n)
+    return t, rng.uniform(-500, 500, (n, 3)), quats(rng, n)
+
+
+def test_two_moving_links_and_static_tool() -> None:
+    rng = np.random.default_rng(1)
+    l1 = moving(rng, 200, 0, 4_000_000)
+    l2 = moving(rng, 150, 20_000_000, 6_000_000)
+    tool = (np.array([T0]), rng.uniform(-50, 50, 3), quats(rng, 1)[0])
+    table = pa.concat_tables(
+        [
+            rows("base", "link1", *l1),
+            rows("link1", "link2", *l2),
+            rows("link2", "tool0", *tool, topic="/tf_static"),
+        ]
+    )
+    tree = TfTree.from_table(table)
+    chain = tree.chain("base", "tool0")
+    assert [(s.parent, s.child, s.inverted) for s in chain.steps] == [
+        ("base", "link1", False),
+        ("link1", "link2", False),
+        ("link2", "tool0", False),
+    ]
+    assert chain.nearest_dynamic is not None and chain.nearest_dynamic.child == "link2"
+
+    lo, hi = max(l1[0][0], l2[0][0]), min(l1[0][-1], l2[0][-1])
+    t = np.sort(rng.integers(lo, hi + 1, 5000))
+    got = tree.lookup("base", "tool0", t)
+    assert got.valid.all()
+    r1, r2, rt = Ref(*l1), Ref(*l2), Ref(*tool)
+    ref = compose(compose(r1.at(t), r2.at(t)), rt.at(t))
+    assert_pose(got.xyz_mm, got.quat_wxyz, ref)
+
+    # TCP samples: the log_times of link2 (nearest dynamic link to tool0), where link1
+    # also has data; the rest give no sample.
+    times = tree.sample_times("base", "tool0")
+    np.testing.assert_array_equal(times, l2[0])
+    s = tree.samples("base", "tool0")
+    inside = (l2[0] >= l1[0][0]) & (l2[0] <= l1[0][-1])
+    assert 0 < inside.sum() < len(inside)
+    np.testing.assert_array_equal(s.t_ns, l2[0][inside])
+    ref = compose(compose(r1.at(s.t_ns), r2.at(s.t_ns)), rt.at(s.t_ns))
+    assert_pose(s.xyz_mm, s.quat_wxyz, ref)
+    # At its own sample times the nearest link is its recorded sample, not interpolated.
+    own = Ref(l2[0][inside], l2[1][inside], l2[2][inside])
+    assert_pose(
+        s.xyz_mm, s.quat_wxyz, compose(compose(r1.at(s.t_ns), own.at(s.t_ns)), rt.at(s.t_ns))
+    )
+
+
+def test_chain_through_a_sibling_branch_and_upwards() -> None:
+    rng = np.random.default_rng(2)
+    odom = moving(rng, 100, 0, 10_000_000)
+    base = moving(rng, 300, 0, 3_333_333)
+    fix = (np.array([T0 + 5]), rng.uniform(-900, 900, 3), quats(rng, 1)[0])
+    cam = (np.array([T0 + 7]), rng.uniform(-900, 900, 3), quats(rng, 1)[0])
+    tree = TfTree.from_table(
+        pa.concat_tables(
+            [
+                rows("map", "odom", *odom),
+                rows("odom", "base_link", *base),
+                rows("map", "fixture_1", *fix, topic="/tf_static"),
+                rows("fixture_1", "camera", *cam, topic="/tf_static"),
+            ]
+        )
+    )
+    chain = tree.chain("base_link", "camera")
+    assert chain.ancestor == "map"
+    assert [(s.parent, s.child, s.inverted) for s in chain.steps] == [
+        ("odom", "base_link", True),
+        ("map", "odom", True),
+        ("map", "fixture_1", False),
+        ("fixture_1", "camera", False),
+    ]
+    lo, hi = max(odom[0][0], base[0][0]), min(odom[0][-1], base[0][-1])
+    t = np.sort(rng.integers(lo, hi + 1, 3000))
+    got = tree.lookup("base_link", "camera", t)
+    assert got.valid.all()
+    ro, rb, rf, rc = Ref(*odom), Ref(*base), Ref(*fix), Ref(*cam)
+    ref = compose(invert(compose(ro.at(t), rb.at(t))), compose(rf.at(t), rc.at(t)))
+    assert_pose(got.xyz_mm, got.quat_wxyz, ref)
+
+    # Target above world: base_link → map is the inverse of map → base_link.
+    up = tree.lookup("base_link", "map", t)
+    assert_pose(up.xyz_mm, up.quat_wxyz, invert(compose(ro.at(t), rb.at(t))))
+    # Up through the static links, across, and down: the inverse of the first lookup.
+    back = tree.lookup("camera", "base_link", t)
+    assert_pose(back.xyz_mm, back.quat_wxyz, invert(ref))
+    # Samples of an upward chain are at the nearest dynamic link: odom → base_link.
+    np.testing.assert_array_equal(tree.sample_times("base_link", "map"), odom[0])
+    # world == target is the identity, valid everywhere, with no sample times.
+    same = tree.lookup("odom", "odom", t[:5])
+    assert same.valid.all()
+    np.testing.assert_array_equal(same.quat_wxyz, np.tile([1.0, 0, 0, 0], (5, 1)))
+    assert len(tree.sample_times("odom", "odom")) == 0
+
+
+def test_several_dynamic_links_across_chunks() -> None:
+    rng = np.random.default_rng(3)
+    links = [moving(rng, 400, k * 1_000_000, 2_500_000) for k in range(5)]
+    names = ["world", "a", "b", "c", "d", "tcp"]
+    tree = TfTree.from_table(
+        pa.concat_tables([rows(names[k], names[k + 1], *links[k]) for k in range(5)])
+    )
+    lo = max(lk[0][0] for lk in links)
+    hi = min(lk[0][-1] for lk in links)
+    t = rng.integers(lo, hi + 1, 3 * tfmod._CHUNK + 17)  # unsorted, several chunks
+    got = tree.lookup("world", "tcp", t)
+    refs = [Ref(*lk) for lk in links]
+    ref = refs[0].at(t)
+    for r in refs[1:]:
+        ref = compose(ref, r.at(t))
+    assert got.valid.all()
+    assert_pose(got.xyz_mm, got.quat_wxyz, ref)
+    # The reverse chain is the inverse pose.
+    back = tree.lookup("tcp", "world", t)
+    assert_pose(back.xyz_mm, back.quat_wxyz, invert(ref))
+
+
+def test_midpoints_match_scipy_slerp_and_sign_flips_take_the_short_arc() -> None:
+    rng = np.random.default_rng(4)
+    t, xyz, q = moving(rng, 500, 0, 4_000_000, jitter=False)
+    # Neighbours up to 150° apart, then every other sample sent as −q.
+    q = np.vstack([q[:1], q[1:]])
+    flipped = q * np.where(np.arange(len(q)) % 2, -1.0, 1.0)[:, None]
+    mid = (t[:-1] + t[1:]) // 2
+    frac = t[:-1] + (t[1:] - t[:-1]) // 7
+    tq = np.concatenate([mid, frac])
+    ref = Ref(t, xyz, q).at(tq)
+    for qs in (q, flipped):
+        tree = TfTree.from_table(rows("a", "b", t, xyz, qs))
+        got = tree.lookup("a", "b", tq)
+        assert got.valid.all()
+        assert_pose(got.xyz_mm, got.quat_wxyz, ref)
+    # The midpoint of a 90° turn about z is 45°, not the 270° long way round.
+    q90 = np.array([[1.0, 0, 0, 0], [-np.sqrt(0.5), 0, 0, -np.sqrt(0.5)]])
+    tree = TfTree.from_table(rows("a", "b", np.array([T0, T0 + 2]), np.zeros(3), q90))
+    got = tree.lookup("a", "b", np.array([T0 + 1]))
+    angle = 2 * np.arccos(abs(got.quat_wxyz[0, 0]))
+    assert abs(angle - np.pi / 4) < 1e-12
+    # Equal neighbours (θ = 0) give that rotation, not 0/0.
+    same = np.tile(q[:1], (2, 1))
+    tree = TfTree.from_table(rows("a", "b", np.array([T0, T0 + 4]), np.zeros(3), same))
+    np.testing.assert_allclose(
+        tree.lookup("a", "b", np.array([T0 + 1])).quat_wxyz, same[:1], rtol=0, atol=Q_TOL
+    )
+    # Tiny rotations between samples (below the slerp fallback threshold) stay exact.
+    dq = Rotation.from_rotvec([[0, 0, 0], [1e-11, 2e-11, 0]])
+    tiny = dq.as_quat(scalar_first=True)
+    tree = TfTree.from_table(rows("a", "b", np.array([T0, T0 + 4]), np.zeros(3), tiny))
+    got = tree.lookup("a", "b", np.array([T0 + 1]))
+    assert_pose(
+        got.xyz_mm,
+        got.quat_wxyz,
+        Ref(np.array([T0, T0 + 4]), np.zeros(3), tiny).at(np.array([T0 + 1])),
+    )
+
+
+def test_times_outside_a_dynamic_link_are_masked_not_extrapolated() -> None:
+    rng = np.random.default_rng(5)
+    l1 = moving(rng, 50, 0, 4_000_000)
+    l2 = moving(rng, 50, 100_000_000, 4_000_000)
+    tree = TfTree.from_table(pa.concat_tables([rows("w", "a", *l1), rows("a", "t", *l2)]))
+    t = np.array(
+        [l1[0][0] - 1, l1[0][0], l2[0][0] - 1, l2[0][0], l1[0][-1], l1[0][-1] + 1, l2[0][-1]]
+    )
+    got = tree.lookup("w", "t", t)
+    np.testing.assert_array_equal(got.valid, [False, False, False, True, True, False, False])
+    assert np.isnan(got.xyz_mm[~got.valid]).all() and np.isnan(got.quat_wxyz[~got.valid]).all()
+    assert np.isfinite(got.xyz_mm[got.valid]).all()
+    # Endpoints of a single link are valid and equal the recorded samples.
+    one = tree.lookup("w", "a", l1[0][[0, -1]])
+    assert one.valid.all()
+    np.testing.assert_array_equal(one.xyz_mm, l1[1][[0, -1]])
+
+
+def test_unrelated_trees_and_the_not_connected_message() -> None:
+    rng = np.random.default_rng(6)
+    q = quats(rng, 1)[0]
+    tree = TfTree.from_table(
+        pa.concat_tables(
+            [
+                rows("map", "odom", np.array([T0, T0 + 10]), [1.0, 0, 0], q),
+                rows("odom", "base_link", np.array([T0, T0 + 10]), [0, 1.0, 0], q),
+                rows("base_link", "arm", np.array([T0]), [0, 0, 1.0], q),
+                rows("arm", "hand", np.array([T0]), [0, 0, 1.0], q),
+                rows("hand", "tool0", np.array([T0]), [0, 0, 1.0], q),
+                rows("world", "fixture_1", np.array([T0]), [5.0, 0, 0], q, "/tf_static"),
+            ]
+        )
+    )
+    assert tree.trees() == [
+        tfmod.Tree("map", ("map", "odom", "base_link", "arm", "hand", "tool0")),
+        tfmod.Tree("world", ("world", "fixture_1")),
+    ]
+    with pytest.raises(FrameNotConnectedError) as err:
+        tree.chain("world", "tool0")
+    msg = str(err.value)
+    assert "'tool0'" in msg and "world frame 'world'" in msg
+    assert "trees found: map → {odom, base_link, arm, hand, …}; world → {fixture_1}" in msg
+    assert isinstance(err.value, IngestError)
+    with pytest.raises(FrameNotConnectedError, match=r"frame 'nope' \(the target frame\) is not"):
+        tree.lookup("world", "nope", np.array([T0]))
+    with pytest.raises(FrameNotConnectedError, match=r"frame 'base' \(the world frame\).*map →"):
+        tree.samples("base", "tool0")
+    empty = TfTree.from_table(TRANSFORMS.empty_table())
+    with pytest.raises(FrameNotConnectedError, match="no transforms"):
+        empty.chain("world", "tool0")
+    assert empty.frames == () and empty.links == () and empty.trees() == []
+
+
+def test_a_link_published_once_is_static_and_holds_at_every_time() -> None:
+    rng = np.random.default_rng(7)
+    dyn = moving(rng, 20, 0, 4_000_000)
+    once = (np.array([T0 + 999_000_000_000]), rng.uniform(-9, 9, 3), quats(rng, 1)[0])
+    twice = (np.array([T0, T0 + 4]), rng.uniform(-9, 9, (2, 3)), quats(rng, 2))
+    tree = TfTree.from_table(
+        pa.concat_tables([rows("w", "a", *dyn), rows("a", "t", *once), rows("w", "b", *twice)])
+    )
+    kinds = {(lk.parent, lk.child): lk for lk in tree.links}
+    assert kinds["a", "t"].kind is LinkKind.STATIC and kinds["a", "t"].rate_hz is None
+    assert kinds["w", "b"].kind is LinkKind.DYNAMIC
+    assert kinds["w", "a"].kind is LinkKind.DYNAMIC
+    assert kinds["w", "a"].rate_hz == pytest.approx(19e9 / (dyn[0][-1] - dyn[0][0]))
+    # The once-published link was stamped long after `dyn` ends, yet holds at all times.
+    got = tree.lookup("w", "t", dyn[0])
+    assert got.valid.all()
+    assert_pose(got.xyz_mm, got.quat_wxyz, compose(Ref(*dyn).at(dyn[0]), Ref(*once).at(dyn[0])))
+    # All-static chain: one constant pose, one sample time (when the chain is known).
+    pose = tree.static_pose("a", "t")
+    np.testing.assert_allclose(pose.xyz_mm, once[1], rtol=0, atol=XYZ_TOL)
+    np.testing.assert_array_equal(tree.sample_times("a", "t"), once[0])
+    s = tree.samples("a", "t")
+    assert len(s.t_ns) == 1 and np.array_equal(s.xyz_mm[0], pose.xyz_mm)
+    assert tree.lookup("a", "t", np.array([0, T0, 2**62])).valid.all()
+    with pytest.raises(DynamicChainError, match="dynamic link w → a"):
+        tree.static_pose("w", "t")
+
+
+def test_tf_static_topic_is_static_and_keeps_the_newest() -> None:
+    rng = np.random.default_rng(8)
+    t = np.array([T0 + 30, T0 + 10, T0 + 20])  # out of order on purpose
+    xyz, q = rng.uniform(-9, 9, (3, 3)), quats(rng, 3)
+    tree = TfTree.from_table(
+        pa.concat_tables(
+            [
+                rows("w", "fixture_1", t, xyz, q, topic="/cell/tf_static"),
+                rows("w", "cam", t, xyz, q, topic="/tf"),
+            ]
+        )
+    )
+    links = {lk.child: lk for lk in tree.links}
+    assert links["fixture_1"].kind is LinkKind.STATIC
+    assert links["fixture_1"].published == 3 and links["fixture_1"].samples == 1
+    assert links["cam"].kind is LinkKind.DYNAMIC
+    pose = tree.static_pose("w", "fixture_1")
+    np.testing.assert_allclose(pose.xyz_mm, xyz[0], rtol=0, atol=XYZ_TOL)  # log_time T0+30
+    assert_pose(
+        pose.xyz_mm[None],
+        pose.quat_wxyz[None],
+        (xyz[:1], Rotation.from_quat(q[:1], scalar_first=True)),
+    )
+
+
+def test_a_frame_with_two_parents_is_a_conflict() -> None:
+    q = np.array([1.0, 0, 0, 0])
+    tree = TfTree.from_table(
+        pa.concat_tables(
+            [
+                rows("base", "tool0", np.array([T0, T0 + 5]), [1.0, 0, 0], q),
+                rows("flange", "tool0", np.array([T0]), [2.0, 0, 0], q),
+                rows("tool0", "probe", np.array([T0]), [3.0, 0, 0], q),
+                rows("base", "fixture_1", np.array([T0]), [4.0, 0, 0], q),
+            ]
+        )
+    )
+    assert tree.conflicts == {"tool0": (("base", 2), ("flange", 1))}
+    with pytest.raises(
+        FrameConflictError, match=r"frame 'tool0' has 2 parents.*'base' \(2 samples\), 'flange'"
+    ):
+        tree.lookup("base", "probe", np.array([T0]))
+    # Frames that do not walk through the conflicted one still resolve.
+    np.testing.assert_array_equal(tree.static_pose("base", "fixture_1").xyz_mm, [4.0, 0, 0])
+    assert any(tr.root == "tool0" for tr in tree.trees())
+
+
+def test_repeated_times_unsorted_rows_dictionary_columns_and_many_links() -> None:
+    rng = np.random.default_rng(9)
+    t, xyz, q = moving(rng, 60, 0, 4_000_000)
+    dup_t = np.concatenate([t, t[[10, 20]]])
+    dup_xyz = np.vstack([xyz, xyz[[10, 20]] + 100.0])  # later duplicates: tf2 keeps the first
+    dup_q = np.vstack([q, q[[10, 20]]])
+    # Rows out of time order; the duplicates come later in the log than the originals.
+    order = np.concatenate([rng.permutation(len(t)), [len(t), len(t) + 1]])
+    table = rows("w", "a", dup_t[order], dup_xyz[order], dup_q[order])
+    # 40 unrelated static links exercise the argsort grouping path.
+    extra = [rows(f"f{k}", f"g{k}", np.array([T0]), [k, 0, 0], [1.0, 0, 0, 0]) for k in range(40)]
+    big = pa.concat_tables([table, *extra])
+    dict_cols = big.set_column(
+        big.schema.get_field_index("child_frame"),
+        "child_frame",
+        big.column("child_frame").dictionary_encode(),
+    )
+    for tb in (big, dict_cols):
+        tree = TfTree.from_table(tb)
+        link = next(lk for lk in tree.links if lk.child == "a")
+        assert (link.samples, link.published, link.repeated) == (60, 62, 2)
+        got = tree.lookup("w", "a", t)
+        np.testing.assert_array_equal(got.xyz_mm, xyz)
+        assert tree.static_pose("f7", "g7").xyz_mm.tolist() == [7.0, 0, 0]
+        assert len(tree.links) == 41
+        assert len(tree.trees()) == 41
+
+
+def test_bad_rows_are_rejected_and_quaternions_normalised() -> None:
+    t = np.array([T0, T0 + 10, T0 + 20])
+    q = np.array([[2.0, 0, 0, 0], [0.0, 0, 0, 0], [0, 0, 0, 3.0]])
+    tree = TfTree.from_table(rows("w", "a", t, np.zeros(3), q))
+    (link,) = tree.links
+    assert (link.samples, link.rejected) == (2, 1)
+    got = tree.lookup("w", "a", np.array([T0, T0 + 10, T0 + 20]))
+    np.testing.assert_allclose(got.quat_wxyz[[0, 2]], [[1, 0, 0, 0], [0, 0, 0, 1]], atol=0)
+    assert got.valid.all()  # T0+10 interpolates between the two kept samples
+
+
+def test_cycles_and_bad_inputs_raise() -> None:
+    q = np.array([1.0, 0, 0, 0])
+    tree = TfTree.from_table(
+        pa.concat_tables(
+            [
+                rows("a", "b", np.array([T0]), [1.0, 0, 0], q),
+                rows("b", "c", np.array([T0]), [1.0, 0, 0], q),
+                rows("c", "a", np.array([T0]), [1.0, 0, 0], q),
+                rows("root", "x", np.array([T0]), [1.0, 0, 0], q),
+            ]
+        )
+    )
+    with pytest.raises(FrameCycleError, match=re.escape("cycle: b → c → a → b")):
+        tree.chain("root", "b")
+    assert {tr.root for tr in tree.trees()} >= {"root"}
+    with pytest.raises(ValueError, match="1-D integer"):
+        tree.lookup("root", "x", np.array([1.5]))
+    with pytest.raises(ValueError, match="lacks column"):
+        TfTree.from_table(pa.table({"log_time_ns": [1]}))
