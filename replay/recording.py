@@ -16,6 +16,9 @@ Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_
 part re-run under the same id, i.e. a later ``part_seq``, is ``{part}#2``, ``#3``, ...)::
 
     /world                                   ViewCoordinates RIGHT_HAND_Z_UP
+    /world/focus                             Transform3D per part: the part's frame at its
+                                             bounding box (centre in x, y; bottom in z);
+                                             the 3-D views' origin: the camera follows it
     /world/fixtures/{fixture}/nominal        Transform3D T_W_O per part, TransformAxes3D
     /world/parts/{part}                      AnyValues: ids, status, method, calibration
     /world/parts/{part}/nominal              Transform3D T_W_O ({O} of this part), axes
@@ -35,17 +38,29 @@ part re-run under the same id, i.e. a later ``part_seq``, is ``{part}#2``, ``#3`
     /metrics/deviation/executed_mm           Scalars per executed sample
     /status                                  TextLog per part (WARN unless ok)
     /notes/replay, /notes/lineage            TextDocument (markdown)
+    /part/summary                            TextDocument per part (one-part layout only):
+                                             offsets with sigmas, gates, features
+    /part/residual_mm                        BarChart per part (one-part layout only):
+                                             residual per feature, in the summary's order
+
+Layouts (the default blueprint): a recording whose parts all share one ``part_id`` (what
+``trace`` writes) gets the *part* layout — the 3-D view beside the part's summary table
+and its residual bar chart; any other gets the *shift* layout — the 3-D view beside the
+residual and pose series and the status log. Both 3-D views have ``/world/focus`` as
+origin and an eye set from the parts' typical size, so the current part fills the view
+without mouse work, and a grid line every 50 mm.
 """
 
 from __future__ import annotations
 
 import json
+import re
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Final
+from typing import Any, Final, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -72,6 +87,14 @@ TCP: Final = "/world/robot/tcp"
 METRICS: Final = "/metrics"
 STATUS: Final = "/status"
 NOTES: Final = "/notes"
+FOCUS: Final = "/world/focus"
+PART_SUMMARY: Final = "/part/summary"
+PART_RESIDUALS: Final = "/part/residual_mm"
+
+APP_SHIFT: Final = "posetrail"
+APP_PART: Final = "posetrail-part"
+Layout = Literal["auto", "shift", "part"]
+"""``auto``: ``part`` when every part has the same ``part_id`` (a trace), else ``shift``."""
 
 DEFAULT_RESIDUAL_SCALE: Final = 100.0
 """Residual arrows are drawn this many times their true length."""
@@ -90,6 +113,15 @@ _ORANGE: Final = (251, 140, 0)
 _GREY: Final = (158, 158, 158)
 _MAGENTA: Final = (200, 60, 200)
 
+GRID_SPACING_MM: Final = 50.0
+"""One grid line every this many millimetres (every tenth line when zoomed out)."""
+_DEFAULT_PART_SIZE_MM: Final = (400.0, 300.0, 50.0)
+# Negative radii are UI points: the same on screen at any zoom.
+_LINE_UI: Final = -1.5
+_POINT_UI: Final = -5.0
+_EYE_DIRECTION: Final = (-0.35, -1.0, 0.75)  # in the part's frame: front left, above
+_EYE_DISTANCE_PER_DIAGONAL: Final = 1.25  # eye distance / the part's xy diagonal
+
 # (entity, parts column, series name) for the per-part residual and pose series.
 _SERIES: Final = (
     (f"{METRICS}/fit/rms_mm", "fit_rms_mm", "fit rms (mm)"),
@@ -104,6 +136,7 @@ _SERIES: Final = (
     (f"{METRICS}/offset/pz_mm", "pz_mm", "pz (mm)"),
 )
 _DEVIATION: Final = f"{METRICS}/deviation/executed_mm"
+_OFFSETS: Final = ("A_deg", "B_deg", "C_deg", "px_mm", "py_mm", "pz_mm")
 
 
 @dataclass(frozen=True, slots=True)
@@ -140,11 +173,47 @@ def fixture_entity_path(fixture_id: str) -> str:
     return f"{FIXTURES}/{_escape(fixture_id)}/nominal"
 
 
-def default_blueprint() -> rrb.Blueprint:
-    """3-D cell view, the residual and pose series, the status log; time panel on ``part``."""
+def default_blueprint(
+    *,
+    layout: Literal["shift", "part"] = "shift",
+    part_size_mm: Sequence[float] | None = None,
+    part_label: str = "",
+) -> rrb.Blueprint:
+    """The recording's default layout; time panel on ``part``, paused at the first part.
+
+    ``shift``: the 3-D view, the residual and pose series, the status log. ``part``: the
+    3-D view, the part's summary table (offsets, gates, features) and its residual per
+    feature. The 3-D view's origin is ``/world/focus`` (the current part's frame at its
+    bounding box), its eye is placed for a part of ``part_size_mm`` (x, y, z extent; a
+    typical bracket when ``None``) to fill most of the view, its grid spaced
+    :data:`GRID_SPACING_MM`.
+    """
+    view_3d = _part_view(part_size_mm, f"Part {part_label} (mm)" if part_label else "Part (mm)")
+    # One document per view (a view shows a single text document), so tabs.
+    notes = rrb.TextDocumentView(origin=f"{NOTES}/replay", name="Notes")
+    lineage = rrb.TextDocumentView(origin=f"{NOTES}/lineage", name="Lineage")
+    time_panel = rrb.TimePanel(timeline=TIMELINE_PART, play_state="paused")
+    if layout == "part":
+        return rrb.Blueprint(
+            rrb.Horizontal(
+                view_3d,
+                rrb.Vertical(
+                    rrb.Tabs(
+                        rrb.TextDocumentView(origin=PART_SUMMARY, name="Offsets, gates, features"),
+                        notes,
+                        lineage,
+                    ),
+                    rrb.BarChartView(origin=PART_RESIDUALS, name="Residual per feature (mm)"),
+                    row_shares=[3, 1],
+                ),
+                column_shares=[3, 2],
+            ),
+            time_panel,
+            collapse_panels=False,
+        )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(origin=WORLD, name="Cell {W} (mm)"),
+            view_3d,
             rrb.Vertical(
                 rrb.TimeSeriesView(origin=f"{METRICS}/fit", name="Fit residual (mm)"),
                 rrb.TimeSeriesView(origin=f"{METRICS}/path", name="Path deviation (mm)"),
@@ -152,17 +221,34 @@ def default_blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(origin=f"{METRICS}/offset", name="Translation offset (mm)"),
             ),
             rrb.Vertical(
-                rrb.TextLogView(origin=STATUS, name="Part status"),
-                # One document per view: a view shows a single text document.
-                rrb.Tabs(
-                    rrb.TextDocumentView(origin=f"{NOTES}/replay", name="Notes"),
-                    rrb.TextDocumentView(origin=f"{NOTES}/lineage", name="Lineage"),
-                ),
+                rrb.TextLogView(origin=STATUS, name="Part status"), rrb.Tabs(notes, lineage)
             ),
-            column_shares=[3, 2, 2],
+            column_shares=[4, 2, 2],
         ),
-        rrb.TimePanel(timeline=TIMELINE_PART),
+        time_panel,
         collapse_panels=False,
+    )
+
+
+def _part_view(part_size_mm: Sequence[float] | None, name: str) -> rrb.Spatial3DView:
+    """A 3-D view in the current part's frame, the eye looking at the part's middle from
+    front left above, far enough for its xy diagonal to fill most of the view."""
+    size = np.asarray(_DEFAULT_PART_SIZE_MM if part_size_mm is None else part_size_mm, float)
+    if size.shape != (3,) or not np.isfinite(size).all():
+        size = np.asarray(_DEFAULT_PART_SIZE_MM)
+    size = np.maximum(size, 1.0)
+    target = np.array([0.0, 0.0, size[2] / 2])
+    direction = np.asarray(_EYE_DIRECTION) / np.linalg.norm(_EYE_DIRECTION)
+    distance = _EYE_DISTANCE_PER_DIAGONAL * float(np.hypot(size[0], size[1]))
+    eye = target + distance * direction
+    return rrb.Spatial3DView(
+        origin=FOCUS,
+        contents=f"{WORLD}/**",
+        name=name,
+        eye_controls=rrb.EyeControls3D(
+            position=[float(v) for v in eye], look_target=[float(v) for v in target]
+        ),
+        line_grid=rrb.LineGrid3D(spacing=GRID_SPACING_MM),
     )
 
 
@@ -174,10 +260,11 @@ def write_recording(
     programs: pa.Table,
     path_samples: pa.Table,
     lineage: Mapping[str, str],
-    application_id: str = "posetrail",
+    application_id: str | None = None,
     recording_id: str | None = None,
     max_path_points_per_part: int | None = None,
     residual_scale: float = DEFAULT_RESIDUAL_SCALE,
+    layout: Layout = "auto",
 ) -> RecordingSummary:
     """Write one ``.rrd`` with every part of ``parts``; atomic (temp file, then rename).
 
@@ -193,6 +280,10 @@ def write_recording(
     lineage
         Provenance (posetrail version, config hash, source files, ...); stored as the
         recording property ``lineage`` and as the ``/notes/lineage`` document.
+    application_id
+        ``None``: ``posetrail`` for the shift layout, ``posetrail-part`` for the part
+        layout. The viewer keeps one active blueprint per application id, so a trace
+        opened after a shift would otherwise be shown in the shift's layout.
     recording_id
         ``None`` derives a stable id from ``application_id``, ``lineage`` and the part
         ids (a random one when ``lineage`` is empty), so rewriting the same inputs gives
@@ -202,6 +293,10 @@ def write_recording(
         most this many samples, first and last kept, for display only; ``None`` keeps all.
     residual_scale
         Residual arrows are drawn this many times longer than the residual.
+    layout
+        The default blueprint (see the module docstring): ``part`` adds the part summary
+        and residual bar chart entities; ``auto`` picks ``part`` when every part has the
+        same ``part_id``.
 
     Raises
     ------
@@ -215,6 +310,8 @@ def write_recording(
         raise ReplayError(f"residual_scale must be a positive number, got {residual_scale!r}")
     if not path.parent.is_dir():
         raise ReplayError(f"output directory does not exist: {path.parent}")
+    if layout not in ("auto", "shift", "part"):
+        raise ReplayError(f"layout must be 'auto', 'shift' or 'part', got {layout!r}")
     for name, table in (
         ("parts", parts),
         ("features", features),
@@ -226,21 +323,31 @@ def write_recording(
             raise MissingColumnsError(name, missing)
 
     shift = _Shift.build(parts, features, programs, path_samples, max_path_points_per_part)
+    one_part = layout == "part" or (layout == "auto" and len(set(shift.part_id)) == 1)
+    focus = _Focus.build(shift)
+    app_id = application_id or (APP_PART if one_part else APP_SHIFT)
+    blueprint = default_blueprint(
+        layout="part" if one_part else "shift",
+        part_size_mm=focus.size_mm,
+        part_label=shift.part_id[0] if one_part and shift.n else "",
+    )
     rid = (
         recording_id
         if recording_id is not None
-        else _stable_recording_id(application_id, lineage, shift.part_id)
+        else _stable_recording_id(app_id, lineage, shift.part_id)
     )
 
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    rec = rr.RecordingStream(application_id, recording_id=rid)
+    rec = rr.RecordingStream(app_id, recording_id=rid)
     try:
         try:
             rec.set_log_time_enabled(False)
-            rec.save(tmp, default_blueprint=default_blueprint())
+            rec.save(tmp, default_blueprint=blueprint)
             rec.send_recording_name(path.stem)
             writer = _Writer(rec)
-            _write_all(writer, shift, lineage, residual_scale, max_path_points_per_part)
+            _write_all(writer, shift, focus, lineage, residual_scale, max_path_points_per_part)
+            if one_part:
+                _write_part_summaries(writer, shift, lineage)
             rec.flush()
         finally:
             rec.disconnect()
@@ -365,6 +472,9 @@ class _Shift:
     start_ns: I64
     has_t: Mask
     values: dict[str, F64]
+    sigma: dict[str, F64]  # sigma_{A_deg,...,pz_mm}; NaN where the column is absent
+    t_O_M: F64
+    q_O_M: F64
     t_W_O: F64
     q_W_O: F64
     W_O_ok: Mask
@@ -470,6 +580,14 @@ class _Shift:
             start_ns=start_ns,
             has_t=has_t,
             values=values,
+            sigma={
+                name: _f64(parts, f"sigma_{name}")
+                if f"sigma_{name}" in parts.column_names
+                else np.full(n, np.nan)
+                for name in _OFFSETS
+            },
+            t_O_M=t_O_M,
+            q_O_M=q_O_M,
             t_W_O=t_W_O,
             q_W_O=q_W_O,
             W_O_ok=W_O_ok,
@@ -547,6 +665,64 @@ def _stable_recording_id(
     return str(uuid.uuid5(uuid.NAMESPACE_URL, f"posetrail:{key}"))
 
 
+def _group_codes(groups: _Groups) -> I64:
+    """Part index of each row of ``groups.order``."""
+    return np.repeat(np.arange(groups.start.size), groups.stop - groups.start)
+
+
+@dataclass(frozen=True, slots=True)
+class _Focus:
+    """Per part the frame ``{F}`` the 3-D view looks from: ``T_W_O``'s rotation (identity
+    without a usable ``T_W_O``) at the centre (x, y) and bottom (z) of the bounding box,
+    in those axes, of everything the part shows: feature points, programs, executed path.
+    ``size_mm`` is the median box extent over the parts (``None`` without any)."""
+
+    ok: Mask
+    t_W_F: F64
+    q_W_F: F64  # wxyz
+    size_mm: tuple[float, float, float] | None
+
+    @staticmethod
+    def build(s: _Shift) -> _Focus:
+        n = s.n
+        q = np.where(s.W_O_ok[:, None], s.q_W_O, np.array([1.0, 0.0, 0.0, 0.0]))
+        t = np.where(s.W_O_ok[:, None], s.t_W_O, 0.0)
+        q_inv = q * np.array([1.0, -1.0, -1.0, -1.0])
+        f = s.feature_groups
+        f_all = _group_codes(f)
+        f_keep = s.W_O_ok[f_all]  # feature points are in {O}: shown only with T_W_O
+        f_code, f_rows = f_all[f_keep], f.order[f_keep]
+        p_code = _group_codes(s.program_groups)
+        p_rows = s.program_groups.order
+        x_code = s.path_code[s.path_kept]
+        points = [s.nominal_O[f_rows], s.measured_O[f_rows]] + [
+            _quat_rotate_wxyz(q_inv[code], xyz[rows] - t[code])
+            for xyz, rows, code in (
+                (s.program_nominal_W, p_rows, p_code),
+                (s.program_corrected_W, p_rows, p_code),
+                (s.path_xyz, s.path_kept, x_code),
+            )
+        ]
+        xyz = np.concatenate(points)
+        code = np.concatenate([f_code, f_code, p_code, p_code, x_code])
+        finite = np.isfinite(xyz).all(axis=1)
+        xyz, code = xyz[finite], code[finite]
+        lo = np.full((n, 3), np.inf)
+        hi = np.full((n, 3), -np.inf)
+        np.minimum.at(lo, code, xyz)
+        np.maximum.at(hi, code, xyz)
+        ok = np.isfinite(lo).all(axis=1)
+        lo, hi = np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0)
+        centre = np.column_stack([(lo[:, :2] + hi[:, :2]) / 2, lo[:, 2]])
+        size = np.median(hi[ok] - lo[ok], axis=0) if ok.any() else None
+        return _Focus(
+            ok=ok,
+            t_W_F=t + _quat_rotate_wxyz(q, centre),
+            q_W_F=q,
+            size_mm=None if size is None else (float(size[0]), float(size[1]), float(size[2])),
+        )
+
+
 # --------------------------------------------------------------------------- writing
 
 
@@ -603,6 +779,7 @@ def _finite_rows(xyz: F64) -> F64:
 def _write_all(
     w: _Writer,
     s: _Shift,
+    focus: _Focus,
     lineage: Mapping[str, str],
     residual_scale: float,
     max_points: int | None,
@@ -610,6 +787,7 @@ def _write_all(
     w.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     _write_notes(w, s, lineage, residual_scale, max_points)
     _write_fixtures(w, s)
+    _write_focus(w, s, focus)
     _write_series(w, s)
     _write_status(w, s)
     _write_executed(w, s)
@@ -677,6 +855,17 @@ def _write_fixtures(w: _Writer, s: _Shift) -> None:
                 translation=s.t_W_O[sel], quaternion=_xyzw(s.q_W_O[sel])
             ),
         )
+
+
+def _write_focus(w: _Writer, s: _Shift, focus: _Focus) -> None:
+    w.by_part(
+        FOCUS,
+        s,
+        np.flatnonzero(focus.ok),
+        lambda sel: rr.Transform3D.columns(
+            translation=focus.t_W_F[sel], quaternion=_xyzw(focus.q_W_F[sel])
+        ),
+    )
 
 
 def _write_series(w: _Writer, s: _Shift) -> None:
@@ -781,11 +970,17 @@ def _write_part(w: _Writer, s: _Shift, i: int, residual_scale: float) -> None:
     ):
         strip = _finite_rows(xyz[prog])
         if len(strip) >= 2:
-            w.log(f"{entity}/paths/{name}", rr.LineStrips3D([strip], colors=[colour]))
+            w.log(
+                f"{entity}/paths/{name}",
+                rr.LineStrips3D([strip], colors=[colour], radii=[_LINE_UI]),
+            )
 
     executed = s.path_xyz[s.path_kept[s.path_kept_groups.rows(i)]]
     if len(executed) >= 2:
-        w.log(f"{entity}/paths/executed", rr.LineStrips3D([executed], colors=[_ORANGE]))
+        w.log(
+            f"{entity}/paths/executed",
+            rr.LineStrips3D([executed], colors=[_ORANGE], radii=[_LINE_UI]),
+        )
 
 
 def _write_features(w: _Writer, s: _Shift, i: int, base: str, residual_scale: float) -> None:
@@ -799,41 +994,165 @@ def _write_features(w: _Writer, s: _Shift, i: int, base: str, residual_scale: fl
     fitted = s.fitted_O[rows]
     residual = s.residual_mm[rows]
 
+    res = np.where(np.isfinite(residual), residual, np.linalg.norm(measured - fitted, axis=1))
+    # One label per feature, on its measured point; the rest carry their values as
+    # AnyValues (the selection panel), so that labels of one feature do not overlap.
     ok = np.isfinite(nominal).all(axis=1)
     if ok.any():
         w.log(
             f"{base}/nominal",
-            rr.Points3D(nominal[ok], labels=fid[ok].tolist(), colors=[_BLUE]),
+            rr.Points3D(nominal[ok], colors=[_BLUE], radii=[_POINT_UI]),
+            rr.AnyValues(feature_id=fid[ok].tolist()),
         )
     m_ok = np.isfinite(measured).all(axis=1)
     inl, out = m_ok & ~outlier, m_ok & outlier
-    if inl.any():
-        w.log(
-            f"{base}/measured",
-            rr.Points3D(measured[inl], labels=fid[inl].tolist(), colors=[_GREEN]),
-        )
-    if out.any():
-        w.log(
-            f"{base}/outliers",
-            rr.Points3D(
-                measured[out],
-                labels=[f"{f} (outlier)" for f in fid[out]],
-                colors=[_RED],
-            ),
-        )
+    for name, sel, colour, suffix in (
+        ("measured", inl, _GREEN, ""),
+        ("outliers", out, _RED, " outlier"),
+    ):
+        if sel.any():
+            w.log(
+                f"{base}/{name}",
+                rr.Points3D(
+                    measured[sel],
+                    labels=_feature_labels(fid[sel], res[sel], suffix),
+                    colors=[colour],
+                ),
+                _feature_values(fid[sel], res[sel]),
+            )
     a_ok = m_ok & np.isfinite(fitted).all(axis=1)
     if a_ok.any():
-        res = np.where(np.isfinite(residual), residual, np.linalg.norm(measured - fitted, axis=1))
         colours = np.where(outlier[a_ok, None], _RED, _MAGENTA).astype(np.uint8)
         w.log(
             f"{base}/residuals",
             rr.Arrows3D(
                 origins=fitted[a_ok],
                 vectors=(measured[a_ok] - fitted[a_ok]) * residual_scale,
-                labels=[
-                    f"{f} {r:.3f} mm (×{residual_scale:g})"
-                    for f, r in zip(fid[a_ok], res[a_ok], strict=True)
-                ],
                 colors=colours,
             ),
+            _feature_values(fid[a_ok], res[a_ok]),
         )
+
+
+def _feature_values(fid: npt.NDArray[np.object_], res: F64) -> rr.AnyValues:
+    """Feature ids and residuals for the selection panel; no residuals when any is
+    missing (a NaN would also make equal recordings compare unequal)."""
+    if np.isfinite(res).all():
+        return rr.AnyValues(feature_id=fid.tolist(), residual_mm=res)
+    return rr.AnyValues(feature_id=fid.tolist())
+
+
+def _feature_labels(fid: npt.NDArray[np.object_], res: F64, suffix: str) -> list[str]:
+    return [
+        f"{f}{suffix}" + (f" {r:.3f} mm" if np.isfinite(r) else "")
+        for f, r in zip(fid.tolist(), res.tolist(), strict=True)
+    ]
+
+
+# --------------------------------------------------------------------------- one part
+
+_GATES: Final = ("translation_mm", "rotation_deg", "fit_rms_mm", "fit_max_mm", "path_max_mm")
+_GATE_FINDING: Final = re.compile(r"\b(\w+) (\S+) > (\S+)")
+
+
+def _tolerances(lineage: Mapping[str, str]) -> dict[str, float]:
+    """``max_<gate>`` limits from a ``configuration`` lineage entry (JSON), if it has them."""
+    try:
+        config = json.loads(lineage.get("configuration", ""))
+        tolerances = config.get("tolerances", {}) if isinstance(config, dict) else {}
+    except (ValueError, AttributeError):
+        return {}
+    out: dict[str, float] = {}
+    for gate in _GATES:
+        value = tolerances.get(f"max_{gate}") if isinstance(tolerances, dict) else None
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            out[gate] = float(value)
+    return out
+
+
+def _num(value: float, digits: int = 4) -> str:
+    return f"{value:.{digits}g}" if np.isfinite(value) else "–"
+
+
+def _write_part_summaries(w: _Writer, s: _Shift, lineage: Mapping[str, str]) -> None:
+    """Per part a markdown summary (offsets with sigmas, gates, features) and a bar chart
+    of the residual per feature, at the part's index: the one-part layout's panels."""
+    rot_deg = np.rad2deg(
+        2.0 * np.arctan2(np.linalg.norm(s.q_O_M[:, 1:], axis=1), np.abs(s.q_O_M[:, 0]))
+    )
+    gate_values = {
+        "translation_mm": np.linalg.norm(s.t_O_M, axis=1),
+        "rotation_deg": rot_deg,
+        "fit_rms_mm": s.values["fit_rms_mm"],
+        "fit_max_mm": s.values["fit_max_mm"],
+        "path_max_mm": s.values["path_max_mm"],
+    }
+    limits = _tolerances(lineage)
+    solved = np.asarray(np.isfinite(s.t_O_M).all(axis=1) & np.isfinite(s.q_O_M).all(axis=1))
+    docs: list[str] = []
+    for i in range(s.n):
+        docs.append(_part_summary(s, i, gate_values, limits, bool(solved[i])))
+        rows = s.feature_groups.rows(i)
+        residual = s.residual_mm[rows]
+        if rows.size and np.isfinite(residual).any():
+            w.at_part(int(s.seq[i]), int(s.start_ns[i]) if s.has_t[i] else None)
+            colour = _RED if bool(s.outlier[rows].any()) else _MAGENTA
+            w.log(PART_RESIDUALS, rr.BarChart(np.nan_to_num(residual), color=colour))
+    w.by_part(
+        PART_SUMMARY,
+        s,
+        np.arange(s.n),
+        lambda sel: rr.TextDocument.columns(
+            text=[docs[k] for k in sel.tolist()],
+            media_type=[rr.MediaType.MARKDOWN.value] * int(sel.size),
+        ),
+    )
+
+
+def _part_summary(
+    s: _Shift,
+    i: int,
+    gate_values: Mapping[str, F64],
+    limits: Mapping[str, float],
+    solved: bool,
+) -> str:
+    info = {name: values[i] for name, values in s.info.items()}
+    reason = info.get("status_reason", "")
+    failed = {m[1]: m[3] for m in _GATE_FINDING.finditer(reason) if m[1] in _GATES}
+    lines = [
+        f"## {_md(s.label[i])}: {_md(info['status'] or '-')}",
+        "",
+        f"method **{_md(info['method'] or '-')}** · fixture {_md(info['fixture_id'] or '-')} · "
+        f"program {_md(info['program_id'] or '-')} · job {_md(info['job_id'] or '-')} · "
+        f"part_seq {int(s.seq[i])}",
+    ]
+    if reason:
+        lines += ["", f"**{_md(reason)}**"]
+    lines += ["", "| offset T_O_M | value | σ |", "|---|---:|---:|"]
+    lines += [
+        f"| {name} | {_num(s.values[name][i])} | {_num(s.sigma[name][i], 2)} |" for name in _OFFSETS
+    ]
+    lines += ["", "| gate | value | limit | |", "|---|---:|---:|---|"]
+    for gate in _GATES:
+        value = float(gate_values[gate][i])
+        limit = failed.get(gate) or (_num(limits[gate]) if gate in limits else "")
+        if gate in failed:
+            verdict = "✗ over"
+        elif not solved or not np.isfinite(value):
+            verdict = "not gated"
+        else:
+            verdict = "✓"
+        lines.append(f"| {gate} | {_num(value)} | {_md(limit)} | {verdict} |")
+    rows = s.feature_groups.rows(i)
+    if rows.size:
+        lines += ["", "| feature | residual (mm) | |", "|---|---:|---|"]
+        lines += [
+            f"| {_md(f)} | {_num(r)} | {'outlier' if o else ''} |"
+            for f, r, o in zip(
+                s.feature_id[rows].tolist(),
+                s.residual_mm[rows].tolist(),
+                s.outlier[rows].tolist(),
+                strict=True,
+            )
+        ]
+    return "\n".join(lines) + "\n"

@@ -159,16 +159,19 @@ def test_actual_frame_is_T_W_O_times_T_O_M(written: tuple[RecordingSummary, Any]
 def test_features_outliers_and_residual_arrows(written: tuple[RecordingSummary, Any]) -> None:
     _, batches = written
     base = f"{P1}/nominal/features"
+    # One label per feature, on the measured point, with the true residual.
     (labels,) = _column(batches[f"{base}/measured"], "Points3D:labels")
-    assert labels == ["hole 0", "hole 1", "hole 2"]
+    assert labels == ["hole 0 0.010 mm", "hole 1 0.010 mm", "hole 2 0.010 mm"]
     (outliers,) = _column(batches[f"{base}/outliers"], "Points3D:labels")
-    assert outliers == ["hole 3 (outlier)"]
+    assert outliers == ["hole 3 outlier 0.500 mm"]
+    assert not _column(batches[f"{base}/nominal"], "Points3D:labels")
     (nominal,) = _column(batches[f"{base}/nominal"], "Points3D:positions")
     np.testing.assert_allclose(nominal, [[0, 0, 0], [100, 0, 0], [100, 50, 0], [0, 50, 0]])
     (vectors,) = _column(batches[f"{base}/residuals"], "Arrows3D:vectors")
     np.testing.assert_allclose(vectors[0], [0.01 * 100, 0, 0], rtol=1e-5)  # ×100 by default
-    (arrow_labels,) = _column(batches[f"{base}/residuals"], "Arrows3D:labels")
-    assert arrow_labels[0] == "hole 0 0.010 mm (×100)"
+    assert not _column(batches[f"{base}/residuals"], "Arrows3D:labels")
+    (residuals,) = _column(batches[f"{base}/residuals"], "residual_mm")  # selection panel
+    assert residuals[0] == pytest.approx(0.01)
     colours = _column(batches[f"{base}/residuals"], "Arrows3D:colors")[0]
     assert colours[3] != colours[0]  # the outlier's arrow stands out
 
@@ -303,10 +306,32 @@ def test_rerun_of_same_part_id_gets_distinct_entity(tmp_path: Path) -> None:
     assert summary.part_entities[5] == second
     batches = _batches(summary.path)
     (labels,) = _column(batches[f"{second}/nominal/features/measured"], "Points3D:labels")
-    assert labels == ["hole 0", "hole 1"]  # its own two points, not P-1's four
+    assert [x.split()[1] for x in labels] == ["0", "1"]  # its own two points, not P-1's four
     (first_labels,) = _column(batches[f"{P1}/nominal/features/measured"], "Points3D:labels")
-    assert first_labels == ["hole 0", "hole 1", "hole 2"]
+    assert [x.split()[1] for x in first_labels] == ["0", "1", "2"]
     assert _column(batches[second], "part_seq") == [[5]]
     text = [t for (t,) in _column(batches["/status"], "TextLog:text")]
     assert text[-1].startswith("P-1#2: ok")
     assert _rrd("verify", str(summary.path)).returncode == 0
+
+
+def test_one_part_gets_the_part_layout(tmp_path: Path, tables: Tables) -> None:
+    """A trace (every part with one part_id): summary table and residual bar chart, its
+    own application id; the shift layout has neither."""
+    one = tables.kwargs() | {"parts": tables.parts.slice(0, 1)}
+    summary = write_recording(tmp_path / "one.rrd", **one, lineage=LINEAGE)
+    batches = _batches(summary.path)
+    (rec,) = RrdReader(summary.path).recordings()
+    assert rec.application_id == "posetrail-part"
+    (doc,) = _column(batches["/part/summary"], "TextDocument:text")
+    assert doc[0].startswith(f"## {NASTY_ID}: out_of_tolerance")
+    assert "| fit_max_mm | 0.06 | 0.5 | ✗ over |" in doc[0]  # the gate it failed, its limit
+    assert "| fit_rms_mm | 0.03 |  | ✓ |" in doc[0]
+    assert "| hole 3 | 0.5001 | outlier |" in doc[0]
+    (bars,) = _column(batches["/part/residual_mm"], "BarChart:values")
+    assert len(bars) == 1
+    # The camera's frame: T_W_O's rotation, at the part's bounding box.
+    assert _column(batches["/world/focus"], "Transform3D:translation")
+    shift = write_recording(tmp_path / "shift.rrd", **tables.kwargs(), lineage=LINEAGE)
+    assert not {"/part/summary", "/part/residual_mm"} & set(shift.entity_paths)
+    assert "/world/focus" in shift.entity_paths
