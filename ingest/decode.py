@@ -305,6 +305,13 @@ def supported(message_encoding: str) -> bool:
     return message_encoding in _PARSERS
 
 
+def parser_for(
+    message_encoding: str, schema_name: str, schema_data: bytes
+) -> Callable[[bytes], Any]:
+    """The payload parser ingest uses for a channel (``KeyError`` for an unknown encoding)."""
+    return _PARSERS[message_encoding](schema_name, schema_data)
+
+
 # --------------------------------------------------------------------------- columnar CDR
 _POSE_FLOATS = 7
 Piece = tuple[
