@@ -29,6 +29,8 @@ from . import fastscan as fs
 from . import wellknown as wk
 from .decode import decode_channel, supported
 from .errors import UnreadableLogError
+from .mapped import MAPPED_FEATURES, MappedDecoder, Resolver
+from .mapping import LogMapping
 from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
 from .validate import check_features
 
@@ -396,11 +398,25 @@ class _Account:
     lost: int = 0
     ignored: int = 0
     reasons: Counter[str] = field(default_factory=Counter)
+    decoder: MappedDecoder | None = None  # a channel selected by the mapping
+    ignore_reason: str | None = None
 
     @classmethod
-    def for_channel(cls, raw: RawLog, channel: Channel) -> _Account:
+    def for_channel(
+        cls, raw: RawLog, channel: Channel, mapping: LogMapping | None = None
+    ) -> _Account:
         schema = raw.schemas.get(channel.schema_id)
+        entry = mapping.channel_for(channel.topic, schema.name) if mapping and schema else None
+        if entry is not None and schema is not None:
+            decoder = MappedDecoder(
+                entry, channel.message_encoding, schema.name, schema.data, channel.topic
+            )
+            return cls(channel, schema, entry.role, decoder=decoder)
         role = wk.role_of(schema.encoding, schema.name) if schema else None
+        frames = mapping.frames if mapping else None
+        if role is Role.TCP_POSE and frames is not None and frames.tcp is not None:
+            why = f"ignored: the TCP comes from the TF tree ({frames.world} → {frames.tcp})"
+            return cls(channel, schema, None, ignore_reason=why)
         return cls(channel, schema, role)
 
     @property
@@ -415,14 +431,17 @@ class _Account:
         self.read += n
         if self.role is None or self.schema is None:
             self.ignored += n
-            self.reasons[
+            why = self.ignore_reason or (
                 "ignored: no contract schema" if self.schema else "ignored: no schema"
-            ] += n
+            )
+            self.reasons[why] += n
             return None
         if not supported(self.channel.message_encoding):
             self.lost += n
             self.reasons[f"unsupported message encoding {self.channel.message_encoding!r}"] += n
             return None
+        if self.decoder is not None:
+            return self._feed_mapped(self.decoder, pieces)
         got = decode_channel(
             self.role,
             self.channel.message_encoding,
@@ -434,6 +453,14 @@ class _Account:
         self.lost += got.n_lost
         self.reasons.update(got.lost)
         return got.table
+
+    def _feed_mapped(self, decoder: MappedDecoder, pieces: list[Piece]) -> pa.Table:
+        table, lost, ignored = decoder.decode(pieces)
+        self.lost += sum(lost.values())
+        self.ignored += sum(ignored.values())
+        self.reasons.update(lost)
+        self.reasons.update(ignored)
+        return table
 
 
 _HIGH_RATE = (Role.TCP_POSE, Role.JOINT_STATE)
@@ -452,7 +479,13 @@ class LogReader:
     After the last segment, ``report`` holds the account of the whole file.
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, segment_rows: int | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        segment_rows: int | None = None,
+        mapping: LogMapping | None = None,
+    ) -> None:
         p = Path(path)
         if not p.exists():
             raise UnreadableLogError(str(p), "no such file")
@@ -462,6 +495,7 @@ class LogReader:
                 raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
         self.path = p
         self.segment_rows = segment_rows
+        self.mapping = mapping if mapping else None
         self.report: FileReport | None = None
         self.n_segments = 0
         # Known before any segment, so that outputs can be keyed by it as they are written.
@@ -469,7 +503,7 @@ class LogReader:
 
     def segments(self) -> Iterator[dict[Role, pa.Table]]:
         if self.path.is_dir():
-            whole = _read_bag_dir(self.path)
+            whole = _read_bag_dir(self.path, self.mapping)
             self.report = whole.report
             self.n_segments = 1
             yield whole.tables
@@ -478,13 +512,21 @@ class LogReader:
         pending: dict[Role, list[pa.Table]] = {role: [] for role in Role}
         semantic_lost: Counter[tuple[str, str]] = Counter()
         raw = RawLog()
+        mapping = self.mapping
+        resolver = Resolver(mapping) if mapping is not None else None
+        mapped: list[pa.Table] = []  # mapped features, resolved segment by segment
 
         def account(cid: int, pieces: list[Piece]) -> None:
             acc = accounts.get(cid)
             if acc is None:
-                acc = accounts[cid] = _Account.for_channel(raw, raw.channels[cid].channel)
+                channel = raw.channels[cid].channel
+                acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
             table = acc.feed(pieces)
-            if table is not None and acc.role is not None and table.num_rows:
+            if table is None or acc.role is None or not table.num_rows:
+                return
+            if acc.decoder is not None and acc.role is Role.FEATURE:
+                mapped.append(table)
+            else:
                 pending[acc.role].append(table)
 
         def emit(cut: int | None) -> dict[Role, pa.Table]:
@@ -505,6 +547,19 @@ class LogReader:
                 k = int(np.searchsorted(t, cut, side="left"))
                 out[role] = table.slice(0, k)
                 pending[role] = [table.slice(k)] if k < table.num_rows else []
+            if resolver is not None:
+                here = _split_mapped(mapped, cut)
+                ahead = pending[Role.TRANSFORM]
+                lo = None if last_cut == -(2**63) else last_cut
+                semantic_lost.update(
+                    resolver.resolve(
+                        out,
+                        here,
+                        lo=lo,
+                        cut=cut,
+                        ahead_tf=pa.concat_tables(ahead) if ahead else None,
+                    )
+                )
             out[Role.FEATURE], lost = check_features(out)
             semantic_lost.update(lost)
             self.n_segments += 1
@@ -528,6 +583,8 @@ class LogReader:
             account(cid, buf.pieces)
             buf.pieces = []
         yield emit(None)
+        if resolver is not None:
+            raw.problems.extend(resolver.problems)
         self.report = _file_report(self.path, self.sha256, raw, accounts, semantic_lost)
 
     def read(self) -> IngestResult:
@@ -612,9 +669,24 @@ def _file_report(
     )
 
 
-def read_log(path: str | os.PathLike[str]) -> IngestResult:
-    """Ingest one MCAP file (or rosbag2 directory) into canonical tables plus its account."""
-    return LogReader(path).read()
+def read_log(path: str | os.PathLike[str], mapping: LogMapping | None = None) -> IngestResult:
+    """Ingest one MCAP file (or rosbag2 directory) into canonical tables plus its account;
+    ``mapping`` maps a cell's own channels and frames (``ingest.mapping``)."""
+    return LogReader(path, mapping=mapping).read()
+
+
+def _split_mapped(mapped: list[pa.Table], cut: int | None) -> pa.Table:
+    """The mapped feature rows before ``cut`` (all of them when None); the rest stay."""
+    if not mapped:
+        return MAPPED_FEATURES.empty_table()
+    table = pa.concat_tables(mapped).sort_by("log_time_ns")
+    mapped.clear()
+    if cut is None:
+        return table
+    k = int(np.searchsorted(table.column("log_time_ns").to_numpy(), cut, side="left"))
+    if k < table.num_rows:
+        mapped.append(table.slice(k))
+    return table.slice(0, k)
 
 
 def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
@@ -675,9 +747,9 @@ def _bag_digest(files: list[Path], results: list[IngestResult] | None = None) ->
     return hashlib.sha256("".join(digests).encode()).hexdigest()
 
 
-def _read_bag_dir(directory: Path) -> IngestResult:
+def _read_bag_dir(directory: Path, mapping: LogMapping | None = None) -> IngestResult:
     """A rosbag2 directory: its MCAP files read in order and accounted as one log."""
-    results = [read_log(f) for f in bag_files(directory)]
+    results = [read_log(f, mapping) for f in bag_files(directory)]
     if len(results) == 1:
         only = results[0]
         return IngestResult(

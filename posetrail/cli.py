@@ -23,6 +23,8 @@ from .errors import PosetrailError, UsageError
 if TYPE_CHECKING:
     from correct import CorrectConfig
 
+    from .config import Settings
+
 EXIT_OK = 0
 EXIT_UNREADABLE = 1
 EXIT_USAGE = 2
@@ -70,6 +72,9 @@ def _parser() -> argparse.ArgumentParser:
     ing = sub.add_parser("ingest", help="write the canonical tables and the ingest report")
     ing.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap")
     ing.add_argument("--out", required=True, type=Path, metavar="DIR")
+    ing.add_argument(
+        "--config", type=Path, metavar="FILE.toml", help="the mapping of a cell's own log"
+    )
 
     sim = sub.add_parser("simulate", help="write a simulated shift as MCAP plus its truth")
     sim.add_argument("--out", required=True, type=Path, metavar="FILE.mcap")
@@ -116,24 +121,50 @@ def _check_inputs(paths: Sequence[Path]) -> None:
 
 
 def _load_config(path: Path | None) -> CorrectConfig:
+    return _load_settings(path).correct
+
+
+def _load_settings(path: Path | None) -> Settings:
     # correct (numpy, the solvers) is imported on demand: `trace` does not need it.
+    from .config import Settings, load_settings
+
     if path is None:
         from correct import CorrectConfig
+        from ingest.mapping import LogMapping
 
-        return CorrectConfig()
-    from .config import load_config
+        return Settings(CorrectConfig(), LogMapping())
+    return load_settings(path)
 
-    return load_config(path)
+
+def _check_mapping(settings: Settings, logs: Sequence[str | Path], config: Path | None) -> None:
+    """Message paths checked against every local log's schemas before anything runs."""
+    if not settings.mapping.channels:
+        return
+    from ingest.errors import MappingError
+    from ingest.mapped import check_mapping
+
+    for log_path in logs:
+        path = Path(log_path)
+        if "://" in str(log_path) or not path.exists():
+            continue
+        try:
+            check_mapping(path, settings.mapping)
+        except MappingError as exc:
+            raise UsageError(f"{config}: {path}: {exc}") from exc
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from .engines import BatchOptions, run_batch
     from .summary import print_batch_summary
 
-    config = _load_config(args.config)
+    settings = _load_settings(args.config)
+    config = settings.correct
+    _check_mapping(settings, args.logs, args.config)
     # Extra keyword options of process_log go here; they travel to every worker and
     # take part in the run key, so changing one reprocesses the logs.
     options: dict[str, object] = {}
+    if settings.mapping:
+        options["mapping"] = settings.mapping
     if args.program:
         from .controllers import load_program_files
 
@@ -158,10 +189,13 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     from .pipeline import ingest_only
 
     _check_inputs(args.logs)
+    settings = _load_settings(args.config)
+    _check_mapping(settings, args.logs, args.config)
+    mapping = settings.mapping or None
     failures = 0
     for path in args.logs:
         try:
-            r = ingest_only(path, args.out)
+            r = ingest_only(path, args.out, mapping=mapping)
         except UnreadableLogError as exc:
             failures += 1
             print(f"posetrail: error: {exc}", file=sys.stderr)

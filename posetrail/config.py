@@ -21,6 +21,10 @@ lock = ["pz"]
 ```
 Top-level keys map onto ``CorrectConfig`` fields; tables onto nested dataclass fields;
 ``programs`` / ``fixtures`` tables map ids onto ``MethodOverride``.
+
+The same file maps a cell's own log (``[frames]``, ``[[channels]]``, and the nominal
+geometry ``features`` / ``features_file`` of ``[programs.*]``): those keys are read by
+:func:`ingest.mapping.parse_mapping` into a :class:`~ingest.mapping.LogMapping`.
 """
 
 from __future__ import annotations
@@ -34,8 +38,20 @@ from pathlib import Path
 from typing import Any
 
 from correct import CorrectConfig
+from ingest.errors import MappingError
+from ingest.mapping import PROGRAM_GEOMETRY_KEYS, LogMapping, parse_mapping
 
 from .errors import ConfigError
+
+_MAPPING_KEYS = ("frames", "channels")
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """Everything one configuration file says: the method settings and the log mapping."""
+
+    correct: CorrectConfig
+    mapping: LogMapping
 
 
 def _build(cls: type, data: dict[str, Any], where: str) -> Any:
@@ -109,7 +125,8 @@ def _coerce(hint: Any, value: Any, where: str) -> Any:
     return value
 
 
-def load_config(path: Path) -> CorrectConfig:
+def load_settings(path: Path) -> Settings:
+    """The configuration file: ``correct``'s settings and the mapping of a cell's log."""
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError as exc:
@@ -117,7 +134,25 @@ def load_config(path: Path) -> CorrectConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from exc
     try:
-        config: CorrectConfig = _build(CorrectConfig, data, "")
+        mapping = parse_mapping(data, path.parent)
+    except MappingError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
+    method_data = {k: v for k, v in data.items() if k not in _MAPPING_KEYS}
+    programs = method_data.get("programs")
+    if isinstance(programs, dict):
+        method_data["programs"] = {
+            pid: {k: v for k, v in s.items() if k not in PROGRAM_GEOMETRY_KEYS}
+            if isinstance(s, dict)
+            else s
+            for pid, s in programs.items()
+        }
+    try:
+        config: CorrectConfig = _build(CorrectConfig, method_data, "")
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from exc
-    return config
+    return Settings(config, mapping)
+
+
+def load_config(path: Path) -> CorrectConfig:
+    """``correct``'s settings of a configuration file (the mapping is checked too)."""
+    return load_settings(path).correct

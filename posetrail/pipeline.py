@@ -17,6 +17,7 @@ import pyarrow.compute as pc
 from correct import CorrectConfig, CorrectResult, correct_log
 from correct import schema as out
 from correct.schema import Provenance, Status
+from ingest.mapping import LogMapping
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
 from replay import write_recording
@@ -117,6 +118,7 @@ def process_log(
     skip_if_current: bool = False,
     extra_programs: pa.Table | ProgramFiles | None = None,
     segment_rows: int | None = SEGMENT_ROWS,
+    mapping: LogMapping | None = None,
 ) -> LogOutcome:
     """Ingest, correct and store one log as one commit; its recording goes with it.
 
@@ -129,9 +131,11 @@ def process_log(
     The log is read in segments cut at part starts (``ingest.reader.LogReader``): each
     is corrected with the programs and calibrations logged so far and its executed path
     written at once, so memory holds one segment plus the per-part tables, whatever the
-    log's length. ``segment_rows=None`` reads the log whole.
+    log's length. ``segment_rows=None`` reads the log whole. ``mapping`` maps a cell's
+    own channels, TF frames and nominal geometry (``[frames]``, ``[[channels]]``,
+    ``[programs.*]`` of the configuration file).
     """
-    reader = LogReader(source, segment_rows=segment_rows)
+    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping)
     sha = reader.sha256
     chash = config_hash(config)
     name = source_file if source_file is not None else str(source)
@@ -230,11 +234,15 @@ def _config_dict(config: CorrectConfig) -> Any:
 
 
 def ingest_only(
-    source: Path, out_dir: Path | str | os.PathLike[str], *, segment_rows: int | None = SEGMENT_ROWS
+    source: Path,
+    out_dir: Path | str | os.PathLike[str],
+    *,
+    segment_rows: int | None = SEGMENT_ROWS,
+    mapping: LogMapping | None = None,
 ) -> FileReport:
     """Write the canonical tables and the ingest account alone (``posetrail ingest``),
     as one commit of kind ``ingest``, segment by segment."""
-    reader = LogReader(source, segment_rows=segment_rows)
+    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping)
     meta = {
         "posetrail_version": __version__,
         "source_file": str(source),
