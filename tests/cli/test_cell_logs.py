@@ -140,9 +140,7 @@ def test_a_measured_feature_without_a_definition_is_lost_with_the_reason(
     r = _posetrail("ingest", str(cell.log_path), "--out", str(store), "--config", str(config))
     assert r.returncode == 0, r.stderr
     topics = ds.dataset(store / "ingest_topics", format="parquet", partitioning="hive").to_table()
-    rows = {
-        t: why
-        for t, why in zip(*topics.select(["topic", "reasons"]).to_pydict().values(), strict=True)
-    }
+    cols = topics.select(["topic", "reasons"]).to_pydict()
+    rows = dict(zip(cols["topic"], cols["reasons"], strict=True))
     assert "feature 'F1' is not defined for program 'PRG-BRACKET-A'" in rows["/cell/probe/result"]
     tomllib.loads(config.read_text())  # still a valid file: only the definition moved
