@@ -31,6 +31,35 @@ EXIT_USAGE = 2
 
 log = logging.getLogger("posetrail")
 
+_DESCRIPTION = (
+    "Workpiece pose correction over robot-cell MCAP logs: solve each part's pose offset\n"
+    "from its probed features, correct its program, store Parquet and replay it in rerun."
+)
+_EPILOG = """\
+start here:
+  posetrail demo                              simulate a shift and run it end to end
+  posetrail inspect LOG.mcap --suggest        a starting posetrail.toml for your cell's log
+  posetrail run LOG.mcap --out store          correct a shift (add --config posetrail.toml)
+  posetrail audit store --html audit.html     the post-shift report
+  posetrail trace PART_ID --store store       one part's history as a recording
+
+exit codes: 0 done, 1 an input could not be read, 2 a usage error
+"""
+_EXAMPLES = {
+    "run": "example:\n  posetrail run shift.mcap logs/ 's3://plant/cell-1/*.mcap' --out store "
+    "--config posetrail.toml",
+    "ingest": "example:\n  posetrail ingest shift.mcap --out tables --config posetrail.toml",
+    "inspect": "example:\n  posetrail inspect cell.mcap\n  posetrail inspect cell.mcap --suggest "
+    "> posetrail.toml",
+    "simulate": "example:\n  posetrail simulate --out shift.mcap --parts 40\n"
+    "  posetrail simulate --style cell --out cell/cell.mcap   # a cell's own log + mapping",
+    "demo": "example:\n  posetrail demo --dir posetrail-demo",
+    "trace": "example:\n  posetrail trace SN-2025-000123 --store store --open",
+    "audit": "example:\n  posetrail audit store --html audit.html --config posetrail.toml",
+    "export": "example:\n  posetrail export SN-2025-000123 --store store --format rapid"
+    " --out programs",
+}
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # type: ignore[override]
@@ -39,12 +68,27 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="posetrail", description=__doc__.splitlines()[0] if __doc__ else None)
+    p = _Parser(
+        prog="posetrail",
+        description=_DESCRIPTION,
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--version", action="version", version=f"posetrail {__version__}")
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
-    run = sub.add_parser("run", help="ingest, correct, store Parquet and write .rrd")
+    def add(name: str, help: str) -> argparse.ArgumentParser:
+        parser: argparse.ArgumentParser = sub.add_parser(
+            name,
+            help=help,
+            description=help[0].upper() + help[1:] + ".",
+            epilog=_EXAMPLES.get(name),
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+        return parser
+
+    run = add("run", help="ingest, correct, store Parquet and write .rrd")
     run.add_argument(
         "logs", nargs="+", metavar="LOG", help="MCAP files, directories, globs or s3:// URIs"
     )
@@ -69,31 +113,44 @@ def _parser() -> argparse.ArgumentParser:
         help="nominal programs as RAPID .mod or KRL .src/.dat files, matched by program id",
     )
 
-    ing = sub.add_parser("ingest", help="write the canonical tables and the ingest report")
+    ing = add("ingest", help="write the canonical tables and the ingest report")
     ing.add_argument("logs", nargs="+", type=Path, metavar="LOG.mcap")
     ing.add_argument("--out", required=True, type=Path, metavar="DIR")
     ing.add_argument(
         "--config", type=Path, metavar="FILE.toml", help="the mapping of a cell's own log"
     )
 
-    sim = sub.add_parser("simulate", help="write a simulated shift as MCAP plus its truth")
+    sim = add("simulate", help="write a simulated shift as MCAP plus its truth")
     sim.add_argument("--out", required=True, type=Path, metavar="FILE.mcap")
     sim.add_argument("--encoding", choices=("ros2", "json", "protobuf"), default="ros2")
     sim.add_argument("--parts", type=int, default=40, metavar="N")
     sim.add_argument("--seed", type=int, default=0, metavar="S")
+    sim.add_argument(
+        "--style",
+        choices=("native", "cell"),
+        default="native",
+        help="native: posetrail's own messages; cell: a cell's own log (custom probe message,"
+        " string part events, TCP through /tf) with posetrail.toml and RAPID files beside it",
+    )
 
-    demo = sub.add_parser("demo", help="simulate a shift, then run the pipeline on it")
+    insp = add("inspect", help="list a log's channels, fields and TF frames")
+    insp.add_argument("logs", nargs="+", type=Path, metavar="LOG")
+    insp.add_argument(
+        "--suggest", action="store_true", help="print a starting posetrail.toml instead"
+    )
+
+    demo = add("demo", help="simulate a shift, then run the pipeline on it")
     demo.add_argument("--dir", type=Path, default=Path("posetrail-demo"), metavar="DIR")
     demo.add_argument("--parts", type=int, default=40, metavar="N")
     demo.add_argument("--encoding", choices=("ros2", "json", "protobuf"), default="ros2")
 
-    trace = sub.add_parser("trace", help="write (or open) the recording of one part's runs")
+    trace = add("trace", help="write (or open) the recording of one part's runs")
     trace.add_argument("part_id", metavar="PART_ID")
     trace.add_argument("--store", required=True, type=Path, metavar="DIR")
     trace.add_argument("--rrd", type=Path, metavar="FILE", help="default trace-<PART_ID>.rrd")
     trace.add_argument("--open", action="store_true", help="start the rerun viewer on it")
 
-    audit = sub.add_parser("audit", help="post-shift report: summary table, SPC, HTML")
+    audit = add("audit", help="post-shift report: summary table, SPC, HTML")
     audit.add_argument("store", type=Path, metavar="DIR")
     audit.add_argument("--html", type=Path, metavar="FILE", help="write the HTML report")
     audit.add_argument(
@@ -104,7 +161,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     audit.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
 
-    export = sub.add_parser("export", help="write corrected programs as RAPID, KRL or CSV")
+    export = add("export", help="write corrected programs as RAPID, KRL or CSV")
     export.add_argument("part_ids", nargs="*", metavar="PART_ID", help="parts to export")
     export.add_argument("--all", action="store_true", help="every part with a corrected program")
     export.add_argument("--store", required=True, type=Path, metavar="DIR")
@@ -226,9 +283,44 @@ def _simulate(out: Path, encoding: str, n_parts: int, seed: int) -> tuple[Path, 
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    if args.style == "cell":
+        return _simulate_cell(args)
     log_path, truth = _simulate(args.out, args.encoding, args.parts, args.seed)
     print(f"simulated shift: {log_path} ({args.encoding}, {args.parts} parts)")
     print(f"truth:           {truth}")
+    return EXIT_OK
+
+
+def _simulate_cell(args: argparse.Namespace) -> int:
+    from .sim import SimConfig, simulate_shift, write_truth
+    from .sim.cell import write_cell_log
+
+    if args.parts < 1:
+        raise UsageError(f"--parts must be at least 1, got {args.parts}")
+    if args.encoding == "protobuf":
+        raise UsageError("--style cell writes ros2 or json (a cell log in protobuf: not yet)")
+    shift = simulate_shift(SimConfig(n_parts=args.parts, seed=args.seed, relog_program=False))
+    cell = write_cell_log(shift, args.out.parent, args.encoding, name=args.out.stem)
+    truth = cell.log_path.with_suffix(".truth.parquet")
+    write_truth(shift.truth, truth)
+    print(f"simulated cell log: {cell.log_path} ({args.encoding}, {args.parts} parts)")
+    print(f"mapping:            {cell.config_path}")
+    print(f"programs:           {' '.join(str(p) for p in cell.program_paths)}")
+    print(f"truth:              {truth}")
+    progs = " ".join(str(p) for p in cell.program_paths)
+    print(
+        f"next: posetrail run {cell.log_path} --out store --config {cell.config_path}"
+        f" --program {progs}"
+    )
+    return EXIT_OK
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from ingest.inspect import inspect_logs, render_report, suggest_config
+
+    _check_inputs(args.logs)
+    report = inspect_logs(args.logs)
+    print(suggest_config(report) if args.suggest else render_report(report), end="")
     return EXIT_OK
 
 
@@ -243,6 +335,16 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     outcome = process_log(log_path, out, _load_config(None))
     print_run_summary([outcome], out, time.perf_counter() - t0)
+    parts = outcome.result.parts
+    statuses = parts.column("status").to_pylist()
+    ids = parts.column("part_id").to_pylist()
+    # a part worth tracing: the first that is not ok, else the first
+    part = next((p for p, s in zip(ids, statuses, strict=True) if s != "ok"), ids[0] if ids else "")
+    print("\nnext:")
+    if outcome.recording is not None:
+        print(f"  rerun {outcome.recording}   # the shift in the viewer")
+    print(f"  posetrail audit {out} --html {args.dir / 'audit.html'}   # the post-shift report")
+    print(f"  posetrail trace {part} --store {out} --open   # one part's history")
     return EXIT_OK
 
 
@@ -298,6 +400,7 @@ _COMMANDS = {
     "run": _cmd_run,
     "ingest": _cmd_ingest,
     "simulate": _cmd_simulate,
+    "inspect": _cmd_inspect,
     "demo": _cmd_demo,
     "trace": _cmd_trace,
     "audit": _cmd_audit,

@@ -115,6 +115,9 @@ def print_batch_summary(result: BatchResult, out: str, stream: TextIO | None = N
             w.write(f"    ... and {n_bad - _WORST} more (see parts/)\n")
     for s in result.failed:
         w.write(f"  failed: {s.error}\n")
+    if not processed and not result.count(SKIPPED):
+        w.write("no outputs written: every log failed (see above)\n")
+        return
     w.write(f"outputs in {out}/:\n")
     for name in ("parts", "features", "programs", "path", "ingest"):
         w.write(f"  {name + '/':<12} {out.rstrip('/')}/{name}\n")
