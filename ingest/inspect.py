@@ -559,9 +559,9 @@ def _text_pattern(value: Any) -> tuple[str, str]:
     if len(parts) == 1:
         return generic, f"the first message, {value[:40]!r}, has one word: edit the pattern"
     at = next((i for i, p in enumerate(parts) if p.lower() in _START_END), None)
-    names = iter(["part_id", "program_id", "fixture_id"])
+    names = iter(["part_id", "program_id", "fixture_id", "job_id"])
     groups = []
-    for i, p in enumerate(parts[:4]):
+    for i, p in enumerate(parts[:5]):
         if i == at:
             end = _START_END[p.lower()]
             end = end.upper() if p.isupper() else end
@@ -570,11 +570,12 @@ def _text_pattern(value: Any) -> tuple[str, str]:
             groups.append(
                 f"(?P<{next(names)}>{token})" if at is not None or i else f"(?P<event>{token})"
             )
-    sep_re = sep if sep != r"\s+" else r"\s+"
+    sep_re = sep
     need = 2 if len(groups) >= 2 else 1
-    pattern = "^" + sep_re.join(groups[:need])
-    if len(groups) > need:
-        pattern += "(?:" + "".join(sep_re + g for g in groups[need:]) + ")?"
+    pattern, tail = "^" + sep_re.join(groups[:need]), ""
+    for g in reversed(groups[need:]):  # each later word optional after the one before
+        tail = f"(?:{sep_re}{g}{tail})?"
+    pattern += tail
     pattern += f"(?:{sep_re}.*)?$"
     note = f"built from the first message {value[:60]!r}"
     if at is None:
@@ -599,7 +600,8 @@ def _template(names: list[str], ids: set[str]) -> str:
         for n in names:
             if v and v in n:
                 head, _, tail = n.partition(v)
-                if all(x.startswith(head) and x.endswith(tail) for x in names):
+                fit = [x for x in names if x.startswith(head) and x.endswith(tail)]
+                if len(fit) > 1 or len(names) == 1:  # others (a "workpiece" frame) stay out
                     return head + "{fixture_id}" + tail
     if len(names) == 1:
         return names[0]

@@ -267,3 +267,25 @@ def test_hostile_channels_are_reported_not_fatal(tmp_path: Path) -> None:
     text = render_report(inspect_logs([path]))
     assert "! schema 'x.Deep'" in text and "! first message: undecodable payload" in text
     tomllib.loads(suggest_config(inspect_logs([path])))
+
+
+def test_pattern_and_fixture_template_guesses() -> None:
+    pattern, note = insp._text_pattern("START SN-1 PRG-A FX-01 JOB-7")
+    assert "built from the first message" in note
+    for text, want in [
+        ("START SN-1 PRG-A FX-01 JOB-7", ("START", "SN-1", "PRG-A", "FX-01", "JOB-7")),
+        ("END SN-1 PRG-A", ("END", "SN-1", "PRG-A", None, None)),
+        ("END SN-1", ("END", "SN-1", None, None, None)),
+    ]:
+        m = re.match(pattern, text)
+        assert m is not None, text
+        assert (m["event"], m["part_id"], m["program_id"], m["fixture_id"], m["job_id"]) == want
+    pattern, note = insp._text_pattern("SN-1|begin")
+    m = re.match(pattern, "SN-1|end")
+    assert m is not None and (m["part_id"], m["event"]) == ("SN-1", "end")
+    _, note = insp._text_pattern("hello")
+    assert "one word" in note
+    frames = ["fixture_FX-01", "fixture_FX-02", "workpiece"]
+    assert insp._template(frames, {"FX-01"}) == "fixture_{fixture_id}"
+    assert insp._template(["st1/fix", "st2/fix"], set()) == "{fixture_id}/fix"
+    assert insp._template(["jig"], {"FX-01"}) == "jig"
