@@ -219,9 +219,10 @@ def measure(png: bytes) -> Picture:
     )
 
 
-# Measured on rerun 0.41.0 / llvmpipe (see test_viewer.py for the numbers): a part in
-# view covers 4-9 % of the view's pixels and spreads over 50-90 % of its width; the
-# empty grid, or the camera turned away from the part, stays under 0.5 % / near 0.
+# Measured on rerun 0.41.0 / llvmpipe, 1920x1080 viewer, 3-D view ~700x760 px: a part
+# in view (thin paths, points, labels) is 1.2-1.5 % scene pixels spread over 58-82 % of
+# the width, 42-47 % of the height; the camera turned away 0.0 % / 0 %; the empty grid
+# before the first part (world axes only) 0.1 %, 13 % x 8 %. Thresholds sit in between.
 MIN_SHARE = 0.005
 MIN_SPREAD = 0.4
 
