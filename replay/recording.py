@@ -54,89 +54,69 @@ without mouse work, and a grid line every 50 mm.
 from __future__ import annotations
 
 import json
-import re
 import uuid
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Final, Literal
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 import rerun as rr
-import rerun.blueprint as rrb
 
+from replay.blueprint import default_blueprint
 from replay.columns import PART_EXTRA_INFO, PART_INFO, REQUIRED_COLUMNS
 from replay.columns import f64_column as _f64
+from replay.entities import (
+    _ACTUAL_AXIS_MM,
+    _BLUE,
+    _DEVIATION,
+    _EMPTY_ID,
+    _FIXTURE_AXIS_MM,
+    _GREEN,
+    _GREY,
+    _LINE_UI,
+    _MAGENTA,
+    _NOMINAL_AXIS_MM,
+    _OFFSETS,
+    _ORANGE,
+    _POINT_UI,
+    _RED,
+    _SERIES,
+    _STATUS_OK,
+    APP_PART,
+    APP_SHIFT,
+    DEFAULT_RESIDUAL_SCALE,
+    FOCUS,
+    NOTES,
+    STATUS,
+    TCP,
+    TIMELINE_PART,
+    TIMELINE_TIME,
+    WORLD,
+    Layout,
+    _md,
+    fixture_entity_path,
+    part_entity_path,
+)
 from replay.errors import MissingColumnsError, ReplayError
+from replay.onepart import _write_part_summaries
+
+__all__ = [
+    "DEFAULT_RESIDUAL_SCALE",
+    "RecordingSummary",
+    "default_blueprint",
+    "fixture_entity_path",
+    "part_entity_path",
+    "write_recording",
+]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
 Mask = npt.NDArray[np.bool_]
-
-TIMELINE_TIME: Final = "time"
-TIMELINE_PART: Final = "part"
-
-WORLD: Final = "/world"
-FIXTURES: Final = "/world/fixtures"
-PARTS: Final = "/world/parts"
-TCP: Final = "/world/robot/tcp"
-METRICS: Final = "/metrics"
-STATUS: Final = "/status"
-NOTES: Final = "/notes"
-FOCUS: Final = "/world/focus"
-PART_SUMMARY: Final = "/part/summary"
-PART_RESIDUALS: Final = "/part/residual_mm"
-
-APP_SHIFT: Final = "posetrail"
-APP_PART: Final = "posetrail-part"
-Layout = Literal["auto", "shift", "part"]
-"""``auto``: ``part`` when every part has the same ``part_id`` (a trace), else ``shift``."""
-
-DEFAULT_RESIDUAL_SCALE: Final = 100.0
-"""Residual arrows are drawn this many times their true length."""
-
-_FIXTURE_AXIS_MM: Final = 60.0
-_ACTUAL_AXIS_MM: Final = 40.0
-_NOMINAL_AXIS_MM: Final = 25.0
-_EMPTY_ID: Final = "<empty>"
-_STATUS_OK: Final = "ok"
-
-# RGB, one colour per kind of thing across every part.
-_BLUE: Final = (66, 133, 244)
-_GREEN: Final = (52, 168, 83)
-_RED: Final = (234, 67, 53)
-_ORANGE: Final = (251, 140, 0)
-_GREY: Final = (158, 158, 158)
-_MAGENTA: Final = (200, 60, 200)
-
-GRID_SPACING_MM: Final = 50.0
-"""One grid line every this many millimetres (every tenth line when zoomed out)."""
-_DEFAULT_PART_SIZE_MM: Final = (400.0, 300.0, 50.0)
-# Negative radii are UI points: the same on screen at any zoom.
-_LINE_UI: Final = -1.5
-_POINT_UI: Final = -5.0
-_EYE_DIRECTION: Final = (-0.35, -1.0, 0.75)  # in the part's frame: front left, above
-_EYE_DISTANCE_PER_DIAGONAL: Final = 1.25  # eye distance / the part's xy diagonal
-
-# (entity, parts column, series name) for the per-part residual and pose series.
-_SERIES: Final = (
-    (f"{METRICS}/fit/rms_mm", "fit_rms_mm", "fit rms (mm)"),
-    (f"{METRICS}/fit/max_mm", "fit_max_mm", "fit max (mm)"),
-    (f"{METRICS}/path/rms_mm", "path_rms_mm", "path rms (mm)"),
-    (f"{METRICS}/path/max_mm", "path_max_mm", "path max (mm)"),
-    (f"{METRICS}/angles/A_deg", "A_deg", "A (deg)"),
-    (f"{METRICS}/angles/B_deg", "B_deg", "B (deg)"),
-    (f"{METRICS}/angles/C_deg", "C_deg", "C (deg)"),
-    (f"{METRICS}/offset/px_mm", "px_mm", "px (mm)"),
-    (f"{METRICS}/offset/py_mm", "py_mm", "py (mm)"),
-    (f"{METRICS}/offset/pz_mm", "pz_mm", "pz (mm)"),
-)
-_DEVIATION: Final = f"{METRICS}/deviation/executed_mm"
-_OFFSETS: Final = ("A_deg", "B_deg", "C_deg", "px_mm", "py_mm", "pz_mm")
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,95 +141,6 @@ class RecordingSummary:
     unmatched_rows: Mapping[str, int]
     size_bytes: int
     part_entities: Mapping[int, str]
-
-
-def part_entity_path(part_id: str) -> str:
-    """Entity path of one part's subtree; ``part_id`` is untrusted text and escaped."""
-    return f"{PARTS}/{_escape(part_id)}"
-
-
-def fixture_entity_path(fixture_id: str) -> str:
-    """Entity path of a fixture's nominal frame ``{O}``; ``fixture_id`` is escaped."""
-    return f"{FIXTURES}/{_escape(fixture_id)}/nominal"
-
-
-def default_blueprint(
-    *,
-    layout: Literal["shift", "part"] = "shift",
-    part_size_mm: Sequence[float] | None = None,
-    part_label: str = "",
-) -> rrb.Blueprint:
-    """The recording's default layout; time panel on ``part``, paused at the first part.
-
-    ``shift``: the 3-D view, the residual and pose series, the status log. ``part``: the
-    3-D view, the part's summary table (offsets, gates, features) and its residual per
-    feature. The 3-D view's origin is ``/world/focus`` (the current part's frame at its
-    bounding box), its eye is placed for a part of ``part_size_mm`` (x, y, z extent; a
-    typical bracket when ``None``) to fill most of the view, its grid spaced
-    :data:`GRID_SPACING_MM`.
-    """
-    view_3d = _part_view(part_size_mm, f"Part {part_label} (mm)" if part_label else "Part (mm)")
-    # One document per view (a view shows a single text document), so tabs.
-    notes = rrb.TextDocumentView(origin=f"{NOTES}/replay", name="Notes")
-    lineage = rrb.TextDocumentView(origin=f"{NOTES}/lineage", name="Lineage")
-    time_panel = rrb.TimePanel(timeline=TIMELINE_PART, play_state="paused")
-    if layout == "part":
-        return rrb.Blueprint(
-            rrb.Horizontal(
-                view_3d,
-                rrb.Vertical(
-                    rrb.Tabs(
-                        rrb.TextDocumentView(origin=PART_SUMMARY, name="Offsets, gates, features"),
-                        notes,
-                        lineage,
-                    ),
-                    rrb.BarChartView(origin=PART_RESIDUALS, name="Residual per feature (mm)"),
-                    row_shares=[3, 1],
-                ),
-                column_shares=[3, 2],
-            ),
-            time_panel,
-            collapse_panels=False,
-        )
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            view_3d,
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin=f"{METRICS}/fit", name="Fit residual (mm)"),
-                rrb.TimeSeriesView(origin=f"{METRICS}/path", name="Path deviation (mm)"),
-                rrb.TimeSeriesView(origin=f"{METRICS}/angles", name="Rotation offset (deg)"),
-                rrb.TimeSeriesView(origin=f"{METRICS}/offset", name="Translation offset (mm)"),
-            ),
-            rrb.Vertical(
-                rrb.TextLogView(origin=STATUS, name="Part status"), rrb.Tabs(notes, lineage)
-            ),
-            column_shares=[4, 2, 2],
-        ),
-        time_panel,
-        collapse_panels=False,
-    )
-
-
-def _part_view(part_size_mm: Sequence[float] | None, name: str) -> rrb.Spatial3DView:
-    """A 3-D view in the current part's frame, the eye looking at the part's middle from
-    front left above, far enough for its xy diagonal to fill most of the view."""
-    size = np.asarray(_DEFAULT_PART_SIZE_MM if part_size_mm is None else part_size_mm, float)
-    if size.shape != (3,) or not np.isfinite(size).all():
-        size = np.asarray(_DEFAULT_PART_SIZE_MM)
-    size = np.maximum(size, 1.0)
-    target = np.array([0.0, 0.0, size[2] / 2])
-    direction = np.asarray(_EYE_DIRECTION) / np.linalg.norm(_EYE_DIRECTION)
-    distance = _EYE_DISTANCE_PER_DIAGONAL * float(np.hypot(size[0], size[1]))
-    eye = target + distance * direction
-    return rrb.Spatial3DView(
-        origin=FOCUS,
-        contents=f"{WORLD}/**",
-        name=name,
-        eye_controls=rrb.EyeControls3D(
-            position=[float(v) for v in eye], look_target=[float(v) for v in target]
-        ),
-        line_grid=rrb.LineGrid3D(spacing=GRID_SPACING_MM),
-    )
 
 
 def write_recording(
@@ -374,11 +265,6 @@ def write_recording(
 
 
 # --------------------------------------------------------------------------- tables
-
-
-def _escape(text: str) -> str:
-    # An empty segment is not a valid entity path part; show a placeholder instead.
-    return str(rr.escape_entity_path_part(text if text else _EMPTY_ID))
 
 
 def _xyz(table: pa.Table, prefix: str, suffix: str = "_mm") -> F64:
@@ -670,11 +556,25 @@ def _group_codes(groups: _Groups) -> I64:
     return np.repeat(np.arange(groups.start.size), groups.stop - groups.start)
 
 
+def _group_extent(xyz: F64, counts: I64) -> tuple[F64, F64]:
+    """Per group of consecutive rows (``counts`` rows each) the min and max of the finite
+    rows; ``inf`` / ``-inf`` for a group without any."""
+    finite = np.isfinite(xyz).all(axis=1, keepdims=True)
+    lo = np.full((counts.size, 3), np.inf)
+    hi = np.full((counts.size, 3), -np.inf)
+    has = counts > 0
+    if xyz.size and has.any():
+        starts = (np.cumsum(counts) - counts)[has]
+        lo[has] = np.minimum.reduceat(np.where(finite, xyz, np.inf), starts, axis=0)
+        hi[has] = np.maximum.reduceat(np.where(finite, xyz, -np.inf), starts, axis=0)
+    return lo, hi
+
+
 @dataclass(frozen=True, slots=True)
 class _Focus:
     """Per part the frame ``{F}`` the 3-D view looks from: ``T_W_O``'s rotation (identity
     without a usable ``T_W_O``) at the centre (x, y) and bottom (z) of the bounding box,
-    in those axes, of everything the part shows: feature points, programs, executed path.
+    in those axes, of what the part shows: feature points, programs, executed path ends.
     ``size_mm`` is the median box extent over the parts (``None`` without any)."""
 
     ok: Mask
@@ -688,29 +588,37 @@ class _Focus:
         q = np.where(s.W_O_ok[:, None], s.q_W_O, np.array([1.0, 0.0, 0.0, 0.0]))
         t = np.where(s.W_O_ok[:, None], s.t_W_O, 0.0)
         q_inv = q * np.array([1.0, -1.0, -1.0, -1.0])
-        f = s.feature_groups
-        f_all = _group_codes(f)
-        f_keep = s.W_O_ok[f_all]  # feature points are in {O}: shown only with T_W_O
-        f_code, f_rows = f_all[f_keep], f.order[f_keep]
-        p_code = _group_codes(s.program_groups)
-        p_rows = s.program_groups.order
-        x_code = s.path_code[s.path_kept]
-        points = [s.nominal_O[f_rows], s.measured_O[f_rows]] + [
-            _quat_rotate_wxyz(q_inv[code], xyz[rows] - t[code])
-            for xyz, rows, code in (
-                (s.program_nominal_W, p_rows, p_code),
-                (s.program_corrected_W, p_rows, p_code),
-                (s.path_xyz, s.path_kept, x_code),
-            )
-        ]
-        xyz = np.concatenate(points)
-        code = np.concatenate([f_code, f_code, p_code, p_code, x_code])
-        finite = np.isfinite(xyz).all(axis=1)
-        xyz, code = xyz[finite], code[finite]
         lo = np.full((n, 3), np.inf)
         hi = np.full((n, 3), -np.inf)
-        np.minimum.at(lo, code, xyz)
-        np.maximum.at(hi, code, xyz)
+        # Each source's rows are grouped by part: reduce each group, then across sources.
+        f = s.feature_groups
+        f_ok = np.repeat(s.W_O_ok, f.stop - f.start)  # feature points are in {O}: need T_W_O
+        p_code = _group_codes(s.program_groups)
+        # Of the executed path only each part's first and last sample: it follows the
+        # corrected program within millimetres, and a shift has millions of samples.
+        xg = s.path_kept_groups
+        has_x = xg.stop > xg.start
+        ends = np.column_stack([xg.start, xg.stop - 1])[has_x].ravel()
+        x_rows = s.path_kept[xg.order[ends]]
+        x_code = np.repeat(np.flatnonzero(has_x), 2)
+        x_groups = _Groups(
+            np.arange(ends.size), np.cumsum(2 * has_x) - 2 * has_x, np.cumsum(2 * has_x)
+        )
+        sources = [
+            (np.where(f_ok[:, None], s.nominal_O[f.order], np.nan), f),
+            (np.where(f_ok[:, None], s.measured_O[f.order], np.nan), f),
+        ] + [
+            (_quat_rotate_wxyz(q_inv[code], xyz[rows] - t[code]), groups)
+            for xyz, rows, code, groups in (
+                (s.program_nominal_W, s.program_groups.order, p_code, s.program_groups),
+                (s.program_corrected_W, s.program_groups.order, p_code, s.program_groups),
+                (s.path_xyz, x_rows, x_code, x_groups),
+            )
+        ]
+        for xyz, groups in sources:
+            g_lo, g_hi = _group_extent(xyz, groups.stop - groups.start)
+            np.minimum(lo, g_lo, out=lo)
+            np.maximum(hi, g_hi, out=hi)
         ok = np.isfinite(lo).all(axis=1)
         lo, hi = np.where(ok[:, None], lo, 0.0), np.where(ok[:, None], hi, 0.0)
         centre = np.column_stack([(lo[:, :2] + hi[:, :2]) / 2, lo[:, 2]])
@@ -833,10 +741,6 @@ def _write_notes(
         + (f"- Rows without a matching part, not shown: {unmatched}\n" if unmatched else "")
     )
     w.log(f"{NOTES}/replay", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
-
-
-def _md(text: str) -> str:
-    return str(text).replace("|", "\\|").replace("\n", " ")
 
 
 def _write_fixtures(w: _Writer, s: _Shift) -> None:
@@ -1047,112 +951,3 @@ def _feature_labels(fid: npt.NDArray[np.object_], res: F64, suffix: str) -> list
         f"{f}{suffix}" + (f" {r:.3f} mm" if np.isfinite(r) else "")
         for f, r in zip(fid.tolist(), res.tolist(), strict=True)
     ]
-
-
-# --------------------------------------------------------------------------- one part
-
-_GATES: Final = ("translation_mm", "rotation_deg", "fit_rms_mm", "fit_max_mm", "path_max_mm")
-_GATE_FINDING: Final = re.compile(r"\b(\w+) (\S+) > (\S+)")
-
-
-def _tolerances(lineage: Mapping[str, str]) -> dict[str, float]:
-    """``max_<gate>`` limits from a ``configuration`` lineage entry (JSON), if it has them."""
-    try:
-        config = json.loads(lineage.get("configuration", ""))
-        tolerances = config.get("tolerances", {}) if isinstance(config, dict) else {}
-    except (ValueError, AttributeError):
-        return {}
-    out: dict[str, float] = {}
-    for gate in _GATES:
-        value = tolerances.get(f"max_{gate}") if isinstance(tolerances, dict) else None
-        if isinstance(value, int | float) and not isinstance(value, bool):
-            out[gate] = float(value)
-    return out
-
-
-def _num(value: float, digits: int = 4) -> str:
-    return f"{value:.{digits}g}" if np.isfinite(value) else "–"
-
-
-def _write_part_summaries(w: _Writer, s: _Shift, lineage: Mapping[str, str]) -> None:
-    """Per part a markdown summary (offsets with sigmas, gates, features) and a bar chart
-    of the residual per feature, at the part's index: the one-part layout's panels."""
-    rot_deg = np.rad2deg(
-        2.0 * np.arctan2(np.linalg.norm(s.q_O_M[:, 1:], axis=1), np.abs(s.q_O_M[:, 0]))
-    )
-    gate_values = {
-        "translation_mm": np.linalg.norm(s.t_O_M, axis=1),
-        "rotation_deg": rot_deg,
-        "fit_rms_mm": s.values["fit_rms_mm"],
-        "fit_max_mm": s.values["fit_max_mm"],
-        "path_max_mm": s.values["path_max_mm"],
-    }
-    limits = _tolerances(lineage)
-    solved = np.asarray(np.isfinite(s.t_O_M).all(axis=1) & np.isfinite(s.q_O_M).all(axis=1))
-    docs: list[str] = []
-    for i in range(s.n):
-        docs.append(_part_summary(s, i, gate_values, limits, bool(solved[i])))
-        rows = s.feature_groups.rows(i)
-        residual = s.residual_mm[rows]
-        if rows.size and np.isfinite(residual).any():
-            w.at_part(int(s.seq[i]), int(s.start_ns[i]) if s.has_t[i] else None)
-            colour = _RED if bool(s.outlier[rows].any()) else _MAGENTA
-            w.log(PART_RESIDUALS, rr.BarChart(np.nan_to_num(residual), color=colour))
-    w.by_part(
-        PART_SUMMARY,
-        s,
-        np.arange(s.n),
-        lambda sel: rr.TextDocument.columns(
-            text=[docs[k] for k in sel.tolist()],
-            media_type=[rr.MediaType.MARKDOWN.value] * int(sel.size),
-        ),
-    )
-
-
-def _part_summary(
-    s: _Shift,
-    i: int,
-    gate_values: Mapping[str, F64],
-    limits: Mapping[str, float],
-    solved: bool,
-) -> str:
-    info = {name: values[i] for name, values in s.info.items()}
-    reason = info.get("status_reason", "")
-    failed = {m[1]: m[3] for m in _GATE_FINDING.finditer(reason) if m[1] in _GATES}
-    lines = [
-        f"## {_md(s.label[i])}: {_md(info['status'] or '-')}",
-        "",
-        f"method **{_md(info['method'] or '-')}** · fixture {_md(info['fixture_id'] or '-')} · "
-        f"program {_md(info['program_id'] or '-')} · job {_md(info['job_id'] or '-')} · "
-        f"part_seq {int(s.seq[i])}",
-    ]
-    if reason:
-        lines += ["", f"**{_md(reason)}**"]
-    lines += ["", "| offset T_O_M | value | σ |", "|---|---:|---:|"]
-    lines += [
-        f"| {name} | {_num(s.values[name][i])} | {_num(s.sigma[name][i], 2)} |" for name in _OFFSETS
-    ]
-    lines += ["", "| gate | value | limit | |", "|---|---:|---:|---|"]
-    for gate in _GATES:
-        value = float(gate_values[gate][i])
-        limit = failed.get(gate) or (_num(limits[gate]) if gate in limits else "")
-        if gate in failed:
-            verdict = "✗ over"
-        elif not solved or not np.isfinite(value):
-            verdict = "not gated"
-        else:
-            verdict = "✓"
-        lines.append(f"| {gate} | {_num(value)} | {_md(limit)} | {verdict} |")
-    rows = s.feature_groups.rows(i)
-    if rows.size:
-        lines += ["", "| feature | residual (mm) | |", "|---|---:|---|"]
-        lines += [
-            f"| {_md(f)} | {_num(r)} | {'outlier' if o else ''} |"
-            for f, r, o in zip(
-                s.feature_id[rows].tolist(),
-                s.residual_mm[rows].tolist(),
-                s.outlier[rows].tolist(),
-                strict=True,
-            )
-        ]
-    return "\n".join(lines) + "\n"

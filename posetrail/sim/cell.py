@@ -780,6 +780,7 @@ def write_cell_log(
 
     programs, relogged = _programs(shift)
     program_paths = []
+    rapid = rapid or _controllers_rapid
     for pid, waypoints in programs.items():
         if rapid is None:
             break
@@ -806,3 +807,12 @@ def write_cell_log(
         features_paths=tuple(features_paths),
         relogged_programs=relogged,
     )
+
+
+def _controllers_rapid(
+    module: str, program_id: str, waypoints: Sequence[Mapping[str, Any]], header: Sequence[str]
+) -> str:
+    """``posetrail.controllers.write_rapid`` as a :data:`RapidWriter` (the default)."""
+    from posetrail.controllers import Waypoint, write_rapid
+
+    return write_rapid(module, program_id, [Waypoint(**w) for w in waypoints], header)

@@ -375,7 +375,10 @@ def test_joint_states_are_the_native_ones(shift: Shift, logs: dict[str, CellLog]
 
 def test_deterministic_and_relog_free(tmp_path: Path) -> None:
     cfg = SimConfig(n_parts=3, seed=11, relog_program=False)
-    assert write_cell_log(simulate_shift(cfg), tmp_path / "n", "ros2").program_paths == ()
+    # without a writer given, controllers.write_rapid writes one module per program
+    default = write_cell_log(simulate_shift(cfg), tmp_path / "n", "ros2").program_paths
+    assert [p.suffix for p in default] == [".mod"] * 2
+    assert load_program_files(list(default)).table.num_rows > 0
     a = write_cell_log(simulate_shift(cfg), tmp_path / "a", "ros2")
     b = write_cell_log(simulate_shift(cfg), tmp_path / "b", "ros2")
     assert a.log_path.read_bytes() == b.log_path.read_bytes()
