@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import re
-import shutil
 import subprocess
 from pathlib import Path
 
@@ -17,9 +16,9 @@ from posetrail.audit.spc import imr_limits
 from posetrail.cli import main
 from posetrail.config import load_config
 from tests.replay.builders import Tables, build_tables, part_row, sha_of, synthetic_log, write_store
+from tests.system import require_chromium
 
 EVIL = "<script>alert(1)</script>"
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
 def _evil_log() -> Tables:
@@ -134,16 +133,17 @@ def test_long_series_are_drawn_as_an_envelope(tmp_path: Path) -> None:
     assert len(text) < 2_000_000
 
 
-@pytest.mark.skipif(CHROMIUM is None, reason="chromium not installed (apt-get install chromium)")
 def test_html_renders_in_headless_chromium(report: AuditReport, tmp_path: Path) -> None:
     from PIL import Image
+
+    chromium = require_chromium()  # skips on a fresh machine; fails under CI=true
 
     html = tmp_path / "audit.html"
     write_html(report, html)
     png = tmp_path / "audit.png"
     done = subprocess.run(
         [
-            str(CHROMIUM),
+            chromium,
             "--headless",
             "--no-sandbox",
             "--disable-gpu",
