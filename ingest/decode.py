@@ -148,6 +148,9 @@ def _feature(msg: Any, style: str, scale: float) -> list[Row]:
             *_xyz(_get(msg, "nominal")),
             *_xyz(_get(msg, "measured")),
             sigma,
+            None,  # normal_x/y/z: posetrail's own message has no normal (a point feature);
+            None,  #   a surface point's normal comes from its part definition
+            None,
             _str(msg, "sensor_id"),
         )
     ]

@@ -62,6 +62,11 @@ FEATURES = pa.schema(
         _mm("measured_y_mm"),
         _mm("measured_z_mm"),
         _mm("sigma_mm"),
+        # A surface point's unit normal (workpiece frame, out of the material); null for a
+        # point feature. shared/CONTRACT.md, "Surface points".
+        pa.field("normal_x", pa.float64(), nullable=True),
+        pa.field("normal_y", pa.float64(), nullable=True),
+        pa.field("normal_z", pa.float64(), nullable=True),
         pa.field("sensor_id", pa.string(), nullable=False),
         _TOPIC,
     ]
