@@ -29,8 +29,9 @@ from . import fastscan as fs
 from . import wellknown as wk
 from .decode import decode_channel, supported
 from .errors import UnreadableLogError
-from .mapped import MAPPED_FEATURES, MappedDecoder, Resolver
+from .mapped import MAPPED_FEATURES, MappedDecoder
 from .mapping import LogMapping
+from .resolve import Resolver
 from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
 from .validate import check_features
 

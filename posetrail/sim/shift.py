@@ -766,7 +766,9 @@ def _from_acc(role: Role, acc: _Acc) -> pa.Table:
     schema = SCHEMAS[role]
     if not acc.cols:
         return schema.empty_table()
-    return _sorted(pa.Table.from_pydict({f.name: acc.cols[f.name] for f in schema}, schema=schema))
+    n = len(next(iter(acc.cols.values())))
+    cols = {f.name: acc.cols.get(f.name, [None] * n) for f in schema}  # nullable extras
+    return _sorted(pa.Table.from_pydict(cols, schema=schema))
 
 
 def _tcp_table(chunks: list[dict[str, np.ndarray]]) -> pa.Table:

@@ -15,9 +15,12 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.dataset as ds
 import pytest
 
+from ingest.reader import read_log
+from ingest.schema import Role
 from ingest.writer import write_log
 from posetrail.sim import SimConfig, simulate_shift
 from posetrail.sim.cell import CellLog, write_cell_log
@@ -144,3 +147,83 @@ def test_a_measured_feature_without_a_definition_is_lost_with_the_reason(
     rows = dict(zip(cols["topic"], cols["reasons"], strict=True))
     assert "feature 'F1' is not defined for program 'PRG-BRACKET-A'" in rows["/cell/probe/result"]
     tomllib.loads(config.read_text())  # still a valid file: only the definition moved
+
+
+@pytest.mark.slow
+def test_segments_cut_through_the_tf_stream_change_nothing(
+    shift_logs: tuple[Path, dict[str, CellLog]], tmp_path: Path
+) -> None:
+    """Read in many segments, the TF tree is carried across every cut: same parts, same
+    executed path as one whole read."""
+    from correct import CorrectConfig
+    from posetrail.config import load_settings
+    from posetrail.controllers import load_program_files
+    from posetrail.pipeline import process_log
+
+    cell = shift_logs[1]["ros2"]
+    mapping = load_settings(cell.config_path).mapping
+    programs = load_program_files(list(cell.program_paths))
+    got = {}
+    for rows in (None, 3_000):
+        store = tmp_path / f"store-{rows}"
+        outcome = process_log(
+            cell.log_path,
+            store,
+            CorrectConfig(),
+            recording=False,
+            mapping=mapping,
+            extra_programs=programs,
+            segment_rows=rows,
+        )
+        got[rows] = (outcome, _parts(store))
+    whole, cut = got[None], got[3_000]
+    assert cut[0].report.messages_lost == whole[0].report.messages_lost == 0
+    for col in COLUMNS:
+        a = np.array(whole[1][col], dtype=float)
+        b = np.array(cut[1][col], dtype=float)
+        assert np.array_equal(np.isnan(a), np.isnan(b)), col
+        assert np.nanmax(np.abs(a - b)) < 1e-9, col
+    paths = [
+        ds.dataset(tmp_path / f"store-{r}" / "path", format="parquet", partitioning="hive")
+        .to_table()
+        .num_rows
+        for r in (None, 3_000)
+    ]
+    assert paths[0] == paths[1] > 0
+
+
+def test_surface_definitions_reach_the_features_and_override_a_logged_nominal(
+    tmp_path: Path,
+) -> None:
+    """A native log's FeatureMeasurement carries its own nominal; a definition in
+    [programs] wins, brings its normal along, and the difference is noted."""
+    from posetrail.config import load_settings
+
+    shift = simulate_shift(SimConfig(n_parts=3, seed=5, relog_program=False))
+    log = tmp_path / "native.mcap"
+    write_log(shift.tables, log, "json")
+    feats = shift.tables[Role.FEATURE]
+    program = shift.tables[Role.PART_EVENT].column("program_id")[0].as_py()
+    first = feats.filter(pc.equal(feats.column("part_id"), feats.column("part_id")[0]))
+    fid = first.column("feature_id")[0].as_py()
+    x, y, z = (first.column(f"nominal_{k}_mm")[0].as_py() for k in "xyz")
+    config = tmp_path / "posetrail.toml"
+    config.write_text(
+        f'[programs."{program}"]\n'
+        f"features.{fid} = {{ point = [{x + 0.5}, {y}, {z}], normal = [0.0, 0.0, 2.0] }}\n"
+    )
+    result = read_log(log, load_settings(config).mapping)
+    got = result.tables[Role.FEATURE]
+    mine = got.filter(pc.equal(got.column("feature_id"), fid))
+    prog_parts = set(
+        shift.tables[Role.PART_EVENT]
+        .filter(pc.equal(shift.tables[Role.PART_EVENT].column("program_id"), program))
+        .column("part_id")
+        .to_pylist()
+    )
+    rows = [r for r in mine.to_pylist() if r["part_id"] in prog_parts]
+    assert rows and all(r["nominal_x_mm"] == pytest.approx(x + 0.5, abs=1e-12) for r in rows)
+    assert all((r["normal_x"], r["normal_y"], r["normal_z"]) == (0.0, 0.0, 1.0) for r in rows)
+    others = got.filter(pc.not_equal(got.column("feature_id"), fid))
+    assert others.column("normal_x").null_count == others.num_rows
+    assert any("the definition wins" in p for p in result.report.problems)
