@@ -1,0 +1,154 @@
+"""Column-wise TFMessage decoding gives what ROS 2's own decoder reads, message for message."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer
+
+from ingest import wellknown as wk
+from ingest.cdr_tf import decode_tf_columnar
+from ingest.reader import read_log
+from ingest.schema import Role
+
+T0 = 1_765_000_000 * 1_000_000_000
+NAME = "tf2_msgs/msg/TFMessage"
+
+
+def _tf(parent: str, child: str, t: int, xyz: Any, q: Any) -> dict[str, Any]:
+    return {
+        "header": {"stamp": {"sec": t // 10**9, "nanosec": t % 10**9}, "frame_id": parent},
+        "child_frame_id": child,
+        "transform": {
+            "translation": dict(zip("xyz", xyz, strict=True)),
+            "rotation": dict(zip("xyzw", q, strict=True)),
+        },
+    }
+
+
+def _write(path: Path, messages: list[tuple[str, int, list[dict[str, Any]]]]) -> None:
+    with path.open("wb") as f:
+        w = Writer(f)
+        schema = w.register_msgdef(NAME, wk.ROS2_MSGDEFS[NAME])
+        for topic, t, transforms in messages:
+            w.write_message(topic, schema, {"transforms": transforms}, log_time=t, publish_time=t)
+        w.finish()
+
+
+def _reference(path: Path) -> list[tuple[Any, ...]]:
+    """Rows read with mcap_ros2's decoder, one per transform, or None for a bad message."""
+    rows: list[tuple[Any, ...]] = []
+    with path.open("rb") as f:
+        for _s, _c, message, ros in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
+            out = []
+            for ts in ros.transforms:
+                tr, q = ts.transform.translation, ts.transform.rotation
+                n = math.sqrt(q.w**2 + q.x**2 + q.y**2 + q.z**2)
+                xyz = (tr.x * 1000, tr.y * 1000, tr.z * 1000)
+                if not all(math.isfinite(v) for v in xyz) or not abs(n - 1) <= 1e-3:
+                    out = None
+                    break
+                stamp = ts.header.stamp.sec * 10**9 + ts.header.stamp.nanosec
+                out.append(
+                    (
+                        message.log_time,
+                        stamp,
+                        ts.header.frame_id,
+                        ts.child_frame_id,
+                        *xyz,
+                        q.w / n,
+                        q.x / n,
+                        q.y / n,
+                        q.z / n,
+                    )
+                )
+            if out is not None:
+                rows.extend(out)
+    return sorted(rows)
+
+
+def _rows(path: Path) -> tuple[list[tuple[Any, ...]], Any]:
+    res = read_log(path)
+    t = res.tables[Role.TRANSFORM]
+    cols = [
+        "log_time_ns",
+        "stamp_ns",
+        "parent_frame",
+        "child_frame",
+        "x_mm",
+        "y_mm",
+        "z_mm",
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+    ]
+    d = t.select(cols).to_pydict()
+    return sorted(zip(*(d[c] for c in cols), strict=True)), res.report
+
+
+def _unit(rng: np.random.Generator) -> list[float]:
+    q = rng.normal(size=4)
+    return list(q / np.linalg.norm(q))
+
+
+def test_mixed_layouts_bad_messages_and_odd_names_match_the_ros2_decoder(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    msgs: list[tuple[str, int, list[dict[str, Any]]]] = []
+    for i in range(400):
+        t = T0 + i * 4_000_000
+        arm = [
+            _tf("base_link", "link_a", t, rng.normal(size=3), _unit(rng)),
+            _tf("link_a", "flange", t, rng.normal(size=3), _unit(rng)),
+        ]
+        if i == 17:
+            arm[1]["transform"]["translation"]["y"] = float("nan")  # lost whole
+        if i == 33:
+            arm[0]["transform"]["rotation"]["w"] = 3.0  # not a unit quaternion: lost
+        msgs.append(("/tf", t, arm))
+        if i % 50 == 0:  # a second layout on the same topic
+            msgs.append(("/tf", t + 1, [_tf("map", "odom", t, rng.normal(size=3), _unit(rng))]))
+        if i % 97 == 0:  # names of every length: layouts never seen before
+            msgs.append(
+                (
+                    "/tf",
+                    t + 2,
+                    [_tf("w" * (i % 7 + 1), "ch" * (i % 5 + 1), t, rng.normal(size=3), _unit(rng))],
+                )
+            )
+        if i == 200:
+            msgs.append(("/tf", t + 3, []))  # an empty message: the per-message path
+    path = tmp_path / "tf.mcap"
+    _write(path, msgs)
+    got, report = _rows(path)
+    want = _reference(path)
+    assert len(got) == len(want) > 700
+    for a, b in zip(got, want, strict=True):
+        assert a[:4] == b[:4]
+        assert a[4:] == pytest.approx(b[4:], abs=1e-12)
+    tf = next(t for t in report.topics if t.topic == "/tf")
+    assert tf.messages_lost == 2
+    assert dict(tf.reasons) == {
+        "non-finite coordinates": 1,
+        "orientation is not a unit quaternion": 1,
+    }
+    assert tf.messages_read == tf.messages_decoded + tf.messages_lost
+    # ... and all of it column-wise but the one empty message
+    with path.open("rb") as f:
+        payloads = [(m.data, m.log_time) for _s, _c, m in make_reader(f).iter_messages()]
+    buf = np.frombuffer(b"".join(p for p, _ in payloads), np.uint8)
+    lengths = np.array([len(p) for p, _ in payloads], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    log_times = np.array([t for _, t in payloads], np.int64)
+    table, lost, rest = decode_tf_columnar([(buf, starts, lengths, log_times)], "/tf")
+    assert sum(r[1].size for r in rest) == 1
+    assert sum(lost.values()) == 2
+    assert table.num_rows == len(want)
