@@ -94,12 +94,12 @@ def _layout(payload: bytes) -> _Layout | None:
     )
 
 
-def _matches(buf: U8, starts: I64, layout: _Layout) -> npt.NDArray[np.bool_]:
-    ok = np.ones(starts.size, bool)
+def _matches(rows: U8, layout: _Layout) -> npt.NDArray[np.bool_]:
+    """Which messages (rows of their whole bytes) have the layout's counts and names."""
+    ok = np.ones(rows.shape[0], bool)
     for off, expect in layout.check:
         want = np.frombuffer(expect, np.uint8)
-        got = gather_rows(buf, starts + off, want.size)
-        ok &= (got == want).all(axis=1)
+        ok &= (rows[:, off : off + want.size] == want).all(axis=1)
     return ok
 
 
@@ -117,17 +117,16 @@ class TfBatch(NamedTuple):
 Piece = tuple[U8, I64, I64, I64]
 
 
-def _decode_layout(
-    buf: U8, starts: I64, log_times: I64, idx: I64, layout: _Layout, base: int
-) -> TfBatch:
+def _decode_layout(rows: U8, log_times: I64, idx: I64, layout: _Layout, base: int) -> TfBatch:
+    """Stamps and doubles of messages that fit ``layout``, from their bytes ``rows``."""
     m, k = idx.size, len(layout.stamp_at)
-    s = starts[idx]
     stamp = np.empty((m, k), np.int64)
     values = np.empty((m, k, 7), np.float64)
     for j in range(k):  # per transform of the layout: a few per message
-        head = gather_rows(buf, s + layout.stamp_at[j], 8).view("<u4").reshape(m, 2)
+        s, v = layout.stamp_at[j], layout.values_at[j]
+        head = np.ascontiguousarray(rows[:, s : s + 8]).view("<u4")
         stamp[:, j] = head[:, 0].view(np.int32).astype(np.int64) * _NS + head[:, 1]
-        values[:, j] = gather_rows(buf, s + layout.values_at[j], 56).view("<f8").reshape(m, 7)
+        values[:, j] = np.ascontiguousarray(rows[:, v : v + 56]).view("<f8")
     which = pa.array(np.tile(np.arange(k, dtype=np.int32), m))
     names_p = pa.array(list(layout.parents), pa.string())
     names_c = pa.array(list(layout.children), pa.string())
@@ -156,8 +155,10 @@ def _layouts(piece: Piece, base: int) -> tuple[list[TfBatch], I64]:
             left = left[1:]
             continue
         same = left[lengths[left] == layout.size]
-        hit = same[_matches(buf, starts[same], layout)]
-        batches.append(_decode_layout(buf, starts, log_times, hit, layout, base))
+        rows = gather_rows(buf, starts[same], layout.size)  # one gather per layout
+        fits = _matches(rows, layout)
+        hit = same[fits]
+        batches.append(_decode_layout(rows[fits], log_times, hit, layout, base))
         left = np.setdiff1d(left, hit, assume_unique=True)
     return batches, np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
 
