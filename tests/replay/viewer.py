@@ -4,7 +4,11 @@ The viewer is started through ``rerun.experimental.ViewerClient.spawn`` with a t
 launcher that execs the wheel's ``rerun`` binary with ``--bind 127.0.0.1`` (``spawn``
 has no bind option, and the viewer binds 0.0.0.0 by default). The launcher ``exec``s, so
 the spawned pid is the viewer itself and the leader of its own process group;
-:func:`headless_viewer` kills that group at the end and checks nothing is left running.
+:func:`spawn_viewer` kills that group at the end and checks nothing is left running.
+
+:func:`headless_viewer` is the test's entry (it skips without a Vulkan driver, fails under
+``CI=true``); :func:`spawn_viewer` is the core without pytest, which
+``docs/screenshots.py`` uses to take the README's pictures.
 """
 
 from __future__ import annotations
@@ -87,8 +91,9 @@ class Viewer:
                 raise AssertionError(f"{rrd} did not load in {timeout_s} s: {state}\n{logs}")
             time.sleep(0.1)
 
-    def shoot(self, view_id: str, part_seq: int) -> bytes:
-        """PNG of one view with the time cursor paused on ``part`` = ``part_seq``."""
+    def shoot(self, view_id: str | None, part_seq: int) -> bytes:
+        """PNG of one view (``None``: the whole window) with the time cursor paused on
+        ``part`` = ``part_seq``."""
         self.client.set_time("part", sequence=part_seq, play_state="paused")
         # The view may still be catching up with the new time (or a new blueprint): shoot
         # until two pictures in a row agree.
@@ -101,7 +106,7 @@ class Viewer:
             last = png
         return last
 
-    def _first_screenshot(self, view_id: str, timeout_s: float = 15.0) -> bytes:
+    def _first_screenshot(self, view_id: str | None, timeout_s: float = 15.0) -> bytes:
         """get_state() lists a blueprint's views a few frames before the UI has them:
         until then a screenshot of one is refused as "not found"."""
         deadline = time.monotonic() + timeout_s
@@ -119,12 +124,23 @@ def headless_viewer(tmp_path: Path) -> Iterator[Viewer]:
     """A headless viewer on a free loopback port; skips (fails under CI=true) without a
     Vulkan driver. Its process group is killed on exit, and checked to be gone."""
     require_vulkan()
+    with spawn_viewer(tmp_path) as viewer:
+        yield viewer
+
+
+@contextlib.contextmanager
+def spawn_viewer(workdir: Path, *, window_size: tuple[int, int] | None = None) -> Iterator[Viewer]:
+    """A headless viewer on a free loopback port, its launcher under ``workdir/bin``; the
+    window ``window_size`` (width, height) logical points, else the viewer's 1920x1080.
+    Its process group is killed on exit, and checked to be gone. Check for a Vulkan driver
+    first (:func:`tests.system.vulkan_drivers`): without one the viewer panics."""
     binary = rerun_binary()
     assert binary.is_file(), f"rerun viewer binary missing: {binary}"
-    bin_dir = tmp_path / "bin"
-    bin_dir.mkdir(exist_ok=True)
+    bin_dir = workdir / "bin"
+    bin_dir.mkdir(parents=True, exist_ok=True)
     launcher = bin_dir / "rerun"
-    launcher.write_text(f'#!/bin/sh\nexec "{binary}" --bind 127.0.0.1 "$@"\n')
+    size = f" --window-size {window_size[0]}x{window_size[1]}" if window_size else ""
+    launcher.write_text(f'#!/bin/sh\nexec "{binary}" --bind 127.0.0.1{size} "$@"\n')
     launcher.chmod(0o755)
     port = _free_loopback_port()
     old_path = os.environ.get("PATH", "")
