@@ -98,7 +98,10 @@ class MappedDecoder:
                     lost["undecodable payload (nested too deeply)"] += 1
                     continue
                 except Exception as exc:
-                    lost[f"undecodable payload ({type(exc).__name__})"] += 1
+                    text = str(exc).splitlines()[0][:80] if str(exc) else ""
+                    lost[
+                        f"undecodable payload ({type(exc).__name__}{': ' if text else ''}{text})"
+                    ] += 1
                     continue
                 try:
                     row = read(msg, t)
