@@ -9,27 +9,31 @@ transform.
 
 Two timelines: ``time`` (MCAP log time; a part's things at its ``start_ns``, executed
 TCP samples at their own ``log_time_ns``) and ``part`` (sequence = ``part_seq``). A part
-that has no ``start_ns`` is logged on ``part`` only. A part's subtree is cleared at the
-next part's index so that scrubbing shows one part at a time; the series keep history.
+that has no ``start_ns`` is logged on ``part`` only. Scrubbing shows one part at a time;
+the series keep history. Everything bulk is sent columnar (``send_columns``).
 
-Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_path`; a
-part re-run under the same id, i.e. a later ``part_seq``, is ``{part}#2``, ``#3``, ...)::
+Entity tree (``{part}`` / ``{fixture}`` are escaped ids, see :func:`part_entity_path`).
+A part's things sit under ``{root}``: in the *shift* layout one ``/world/part`` for every
+part, a row per part (thousands of parts are a few dozen chunks; a part that lacks one
+of them has a ``Clear`` row there); in the *part* layout (a trace) ``/world/parts/{part}``
+per part, a re-run under the same id (a later ``part_seq``) ``{part}#2``, ``#3``, ...,
+recursively cleared at the next part's index (see :mod:`replay.parts`)::
 
     /world                                   ViewCoordinates RIGHT_HAND_Z_UP
     /world/focus                             Transform3D per part: the part's frame at its
                                              bounding box (centre in x, y; bottom in z);
                                              the 3-D views' origin: the camera follows it
     /world/fixtures/{fixture}/nominal        Transform3D T_W_O per part, TransformAxes3D
-    /world/parts/{part}                      AnyValues: ids, status, method, calibration
-    /world/parts/{part}/nominal              Transform3D T_W_O ({O} of this part), axes
-    /world/parts/{part}/nominal/features/nominal    Points3D, workpiece coords
-    /world/parts/{part}/nominal/features/measured   Points3D, {O}, inliers
-    /world/parts/{part}/nominal/features/outliers   Points3D, {O}, rejected points
-    /world/parts/{part}/nominal/features/residuals  Arrows3D fitted → measured, scaled
-    /world/parts/{part}/actual               Transform3D T_W_M = T_W_O · T_O_M, axes
-    /world/parts/{part}/paths/nominal        LineStrips3D, {W}
-    /world/parts/{part}/paths/corrected      LineStrips3D, {W}
-    /world/parts/{part}/paths/executed       LineStrips3D, {W} (maybe decimated)
+    {root}                                   AnyValues: ids, label, status, method, ...
+    {root}/nominal                           Transform3D T_W_O ({O} of this part), axes
+    {root}/nominal/features/nominal          Points3D, workpiece coords
+    {root}/nominal/features/measured         Points3D, {O}, inliers
+    {root}/nominal/features/outliers         Points3D, {O}, rejected points
+    {root}/nominal/features/residuals        Arrows3D fitted → measured, scaled
+    {root}/actual                            Transform3D T_W_M = T_W_O · T_O_M, axes
+    {root}/paths/nominal                     LineStrips3D, {W}
+    {root}/paths/corrected                   LineStrips3D, {W}
+    {root}/paths/executed                    LineStrips3D, {W} (maybe decimated)
     /world/robot/tcp                         Points3D per executed sample, {W}
     /metrics/fit/{rms_mm,max_mm}             Scalars per part
     /metrics/path/{rms_mm,max_mm}            Scalars per part
@@ -71,20 +75,11 @@ from replay.blueprint import default_blueprint
 from replay.columns import PART_EXTRA_INFO, PART_INFO, REQUIRED_COLUMNS
 from replay.columns import f64_column as _f64
 from replay.entities import (
-    _ACTUAL_AXIS_MM,
-    _BLUE,
     _DEVIATION,
     _EMPTY_ID,
     _FIXTURE_AXIS_MM,
-    _GREEN,
-    _GREY,
-    _LINE_UI,
-    _MAGENTA,
-    _NOMINAL_AXIS_MM,
     _OFFSETS,
     _ORANGE,
-    _POINT_UI,
-    _RED,
     _SERIES,
     _STATUS_OK,
     APP_PART,
@@ -92,6 +87,7 @@ from replay.entities import (
     DEFAULT_RESIDUAL_SCALE,
     FOCUS,
     NOTES,
+    PART,
     STATUS,
     TCP,
     TIMELINE_PART,
@@ -104,6 +100,7 @@ from replay.entities import (
 )
 from replay.errors import MissingColumnsError, ReplayError
 from replay.onepart import _write_part_summaries
+from replay.parts import write_parts
 
 __all__ = [
     "DEFAULT_RESIDUAL_SCALE",
@@ -126,8 +123,10 @@ class RecordingSummary:
     ``rows`` counts the rows sent per entity path (static rows included), which is what
     a reader finds in the file's chunks for that entity. ``unmatched_rows`` counts rows of
     ``features`` / ``programs`` / ``path`` whose ``part_seq`` is not in ``parts``; they are
-    not shown. ``part_entities`` maps each part's ``part_seq`` to its entity path (a part
-    re-run under the same id gets ``#2``, ``#3``, ... in order of ``part_seq``).
+    not shown. ``part_entities`` maps each part's ``part_seq`` to the root of its things:
+    ``/world/part`` for every part in the shift layout; in the part layout its own
+    subtree (a part re-run under the same id gets ``#2``, ``#3``, ... in order of
+    ``part_seq``).
     """
 
     path: Path
@@ -236,7 +235,9 @@ def write_recording(
             rec.save(tmp, default_blueprint=blueprint)
             rec.send_recording_name(path.stem)
             writer = _Writer(rec)
-            _write_all(writer, shift, focus, lineage, residual_scale, max_path_points_per_part)
+            _write_all(
+                writer, shift, focus, lineage, residual_scale, max_path_points_per_part, one_part
+            )
             if one_part:
                 _write_part_summaries(writer, shift, lineage)
             rec.flush()
@@ -259,7 +260,10 @@ def write_recording(
         unmatched_rows=MappingProxyType(dict(shift.unmatched)),
         size_bytes=path.stat().st_size,
         part_entities=MappingProxyType(
-            {int(q): e for q, e in zip(shift.seq.tolist(), shift.entity, strict=True)}
+            {
+                int(q): e if one_part else PART
+                for q, e in zip(shift.seq.tolist(), shift.entity, strict=True)
+            }
         ),
     )
 
@@ -680,10 +684,6 @@ class _Writer:
             self.columns(entity, idx, make(sel), int(sel.size))
 
 
-def _finite_rows(xyz: F64) -> F64:
-    return xyz[np.isfinite(xyz).all(axis=1)]
-
-
 def _write_all(
     w: _Writer,
     s: _Shift,
@@ -691,6 +691,7 @@ def _write_all(
     lineage: Mapping[str, str],
     residual_scale: float,
     max_points: int | None,
+    per_part: bool,
 ) -> None:
     w.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     _write_notes(w, s, lineage, residual_scale, max_points)
@@ -699,8 +700,8 @@ def _write_all(
     _write_series(w, s)
     _write_status(w, s)
     _write_executed(w, s)
-    for i in range(s.n):
-        _write_part(w, s, i, residual_scale)
+    roots = s.entity if per_part else [PART] * s.n
+    write_parts(w, s, roots, not per_part, residual_scale)
 
 
 def _write_notes(
@@ -831,123 +832,3 @@ def _write_executed(w: _Writer, s: _Shift) -> None:
         ]
         w.log(_DEVIATION, rr.SeriesLines(names="executed − corrected (mm)"), static=True)
         w.columns(_DEVIATION, idx_dev, rr.Scalars.columns(scalars=s.path_dev[rows]), int(rows.size))
-
-
-def _write_part(w: _Writer, s: _Shift, i: int, residual_scale: float) -> None:
-    entity = s.entity[i]
-    w.at_part(int(s.seq[i]), int(s.start_ns[i]) if s.has_t[i] else None)
-    if i > 0:
-        # One part at a time in the 3-D view; the series keep the history.
-        w.log(s.entity[i - 1], rr.Clear(recursive=True))
-    w.log(
-        entity,
-        rr.AnyValues(
-            part_id=s.part_id[i],
-            part_seq=int(s.seq[i]),
-            **{name: values[i] or "-" for name, values in s.info.items()},  # "" is dropped
-        ),
-    )
-
-    if s.W_O_ok[i]:
-        frame_O = f"{entity}/nominal"
-        w.log(
-            frame_O,
-            rr.Transform3D(
-                translation=s.t_W_O[i], quaternion=rr.Quaternion(xyzw=_xyzw(s.q_W_O[i]))
-            ),
-            rr.TransformAxes3D(_NOMINAL_AXIS_MM),
-        )
-        _write_features(w, s, i, f"{frame_O}/features", residual_scale)
-    if s.W_M_ok[i]:
-        w.log(
-            f"{entity}/actual",
-            rr.Transform3D(
-                translation=s.t_W_M[i], quaternion=rr.Quaternion(xyzw=_xyzw(s.q_W_M[i]))
-            ),
-            rr.TransformAxes3D(_ACTUAL_AXIS_MM),
-        )
-
-    prog = s.program_groups.rows(i)
-    for name, xyz, colour in (
-        ("nominal", s.program_nominal_W, _GREY),
-        ("corrected", s.program_corrected_W, _GREEN),
-    ):
-        strip = _finite_rows(xyz[prog])
-        if len(strip) >= 2:
-            w.log(
-                f"{entity}/paths/{name}",
-                rr.LineStrips3D([strip], colors=[colour], radii=[_LINE_UI]),
-            )
-
-    executed = s.path_xyz[s.path_kept[s.path_kept_groups.rows(i)]]
-    if len(executed) >= 2:
-        w.log(
-            f"{entity}/paths/executed",
-            rr.LineStrips3D([executed], colors=[_ORANGE], radii=[_LINE_UI]),
-        )
-
-
-def _write_features(w: _Writer, s: _Shift, i: int, base: str, residual_scale: float) -> None:
-    rows = s.feature_groups.rows(i)
-    if rows.size == 0:
-        return
-    fid = s.feature_id[rows]
-    outlier = s.outlier[rows]
-    nominal = s.nominal_O[rows]
-    measured = s.measured_O[rows]
-    fitted = s.fitted_O[rows]
-    residual = s.residual_mm[rows]
-
-    res = np.where(np.isfinite(residual), residual, np.linalg.norm(measured - fitted, axis=1))
-    # One label per feature, on its measured point; the rest carry their values as
-    # AnyValues (the selection panel), so that labels of one feature do not overlap.
-    ok = np.isfinite(nominal).all(axis=1)
-    if ok.any():
-        w.log(
-            f"{base}/nominal",
-            rr.Points3D(nominal[ok], colors=[_BLUE], radii=[_POINT_UI]),
-            rr.AnyValues(feature_id=fid[ok].tolist()),
-        )
-    m_ok = np.isfinite(measured).all(axis=1)
-    inl, out = m_ok & ~outlier, m_ok & outlier
-    for name, sel, colour, suffix in (
-        ("measured", inl, _GREEN, ""),
-        ("outliers", out, _RED, " outlier"),
-    ):
-        if sel.any():
-            w.log(
-                f"{base}/{name}",
-                rr.Points3D(
-                    measured[sel],
-                    labels=_feature_labels(fid[sel], res[sel], suffix),
-                    colors=[colour],
-                ),
-                _feature_values(fid[sel], res[sel]),
-            )
-    a_ok = m_ok & np.isfinite(fitted).all(axis=1)
-    if a_ok.any():
-        colours = np.where(outlier[a_ok, None], _RED, _MAGENTA).astype(np.uint8)
-        w.log(
-            f"{base}/residuals",
-            rr.Arrows3D(
-                origins=fitted[a_ok],
-                vectors=(measured[a_ok] - fitted[a_ok]) * residual_scale,
-                colors=colours,
-            ),
-            _feature_values(fid[a_ok], res[a_ok]),
-        )
-
-
-def _feature_values(fid: npt.NDArray[np.object_], res: F64) -> rr.AnyValues:
-    """Feature ids and residuals for the selection panel; no residuals when any is
-    missing (a NaN would also make equal recordings compare unequal)."""
-    if np.isfinite(res).all():
-        return rr.AnyValues(feature_id=fid.tolist(), residual_mm=res)
-    return rr.AnyValues(feature_id=fid.tolist())
-
-
-def _feature_labels(fid: npt.NDArray[np.object_], res: F64, suffix: str) -> list[str]:
-    return [
-        f"{f}{suffix}" + (f" {r:.3f} mm" if np.isfinite(r) else "")
-        for f, r in zip(fid.tolist(), res.tolist(), strict=True)
-    ]

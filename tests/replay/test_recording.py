@@ -28,9 +28,22 @@ from tests.replay.builders import NASTY_ID, Tables, build_tables, feature_rows, 
 
 RERUN = Path(sys.executable).parent / "rerun"
 LINEAGE = {"posetrail_version": "0.1.0", "config_hash": "cfg0", "source_file": "shift.mcap"}
-P1 = part_entity_path("P-1")
+PART = "/world/part"  # the shift layout: every part's rows under one subtree
+P1 = part_entity_path("P-1")  # the one-part layout: a subtree per part
 NASTY = part_entity_path(NASTY_ID)
 P3 = part_entity_path("P-3")
+PART_ENTITIES = (
+    "",
+    "/nominal",
+    "/actual",
+    "/nominal/features/nominal",
+    "/nominal/features/measured",
+    "/nominal/features/outliers",
+    "/nominal/features/residuals",
+    "/paths/nominal",
+    "/paths/corrected",
+    "/paths/executed",
+)
 
 
 def _write(tmp_path: Path, tables: Tables, **kw: Any) -> RecordingSummary:
@@ -54,6 +67,27 @@ def _column(batches: list[pa.RecordBatch], name: str) -> list[Any]:
     return [cell for _, cell in sorted(rows, key=lambda r: r[0])]
 
 
+def _rows_at(batches: list[pa.RecordBatch], seq: int) -> list[dict[str, Any]]:
+    """The rows of one entity at part ``seq``, as {component: cell}."""
+    rows = []
+    for b in batches:
+        if "part" in b.schema.names:
+            rows += [r for r in b.to_pylist() if r["part"] == seq]
+    return rows
+
+
+def _at(batches: list[pa.RecordBatch], name: str, seq: int) -> Any:
+    """The cell of component ``name`` at part ``seq``: the part's own row (exactly one);
+    ``None`` where that row is a Clear."""
+    (row,) = _rows_at(batches, seq)
+    return row.get(name)
+
+
+def _cleared_at(batches: list[pa.RecordBatch], seq: int) -> bool:
+    (row,) = _rows_at(batches, seq)
+    return row.get("Clear:is_recursive") is not None
+
+
 def _rrd(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [str(RERUN), "rrd", *args], capture_output=True, text=True, timeout=60, check=False
@@ -70,6 +104,22 @@ def written(tmp_path_factory: pytest.TempPathFactory) -> tuple[RecordingSummary,
         **build_tables().kwargs(),
         lineage=LINEAGE,
         max_path_points_per_part=10,
+    )
+    return summary, _batches(summary.path)
+
+
+@pytest.fixture(scope="module")
+def per_part(tmp_path_factory: pytest.TempPathFactory) -> tuple[RecordingSummary, dict[str, Any]]:
+    """The same shift in the one-part layout (what `trace` writes): a subtree per part."""
+    import rerun as rr
+
+    rr.set_strict_mode(True)
+    summary = write_recording(
+        tmp_path_factory.mktemp("rec") / "parts.rrd",
+        **build_tables().kwargs(),
+        lineage=LINEAGE,
+        max_path_points_per_part=10,
+        layout="part",
     )
     return summary, _batches(summary.path)
 
@@ -103,32 +153,38 @@ def test_entity_tree_and_row_counts_match_file(written: tuple[RecordingSummary, 
         "/metrics/offset/pz_mm",
         "/metrics/deviation/executed_mm",
     }
-    for part in (P1, NASTY):
-        expected |= {
-            part,
-            f"{part}/nominal",
-            f"{part}/actual",
-            f"{part}/nominal/features/nominal",
-            f"{part}/nominal/features/measured",
-            f"{part}/nominal/features/outliers",
-            f"{part}/nominal/features/residuals",
-            f"{part}/paths/nominal",
-            f"{part}/paths/corrected",
-            f"{part}/paths/executed",
-        }
+    expected |= {PART + e for e in PART_ENTITIES}
     assert expected <= set(summary.entity_paths)
+    # A shift is not a subtree per part: every part is a row of the same few entities.
+    assert not [e for e in summary.entity_paths if e.startswith("/world/parts")]
+    assert dict(summary.part_entities) == dict.fromkeys((0, 1, 2), PART)
+    # Each of them has exactly one row at each part: the part's own, or a Clear so that
+    # the previous part's thing does not linger in the 3-D view.
+    for e in PART_ENTITIES:
+        for seq in (0, 1, 2):
+            assert len(_rows_at(batches[PART + e], seq)) == 1, (e, seq)
+        assert not _cleared_at(batches[PART + e], 0), e
+    assert [_at(batches[PART], "part_id", q) for q in (0, 1, 2)] == [["P-1"], [NASTY_ID], ["P-3"]]
     # Degenerate part: placed (T_W_O is known) but no actual frame, fit or planned path.
-    assert f"{P3}/nominal/features/measured" in summary.entity_paths
+    assert _at(batches[f"{PART}/nominal/features/measured"], "Points3D:positions", 2)
     for missing in ("actual", "nominal/features/residuals", "paths/corrected"):
-        assert f"{P3}/{missing}" not in summary.entity_paths
+        assert _cleared_at(batches[f"{PART}/{missing}"], 2), missing
     for entity, n in summary.rows.items():
         assert sum(b.num_rows for b in batches[entity]) == n, entity
     assert summary.parts == 3
     assert summary.unmatched_rows == {"features": 1, "programs": 0, "path": 0}
 
 
-def test_untrusted_ids_are_escaped(written: tuple[RecordingSummary, Any]) -> None:
-    _, batches = written
+def test_untrusted_ids_are_escaped(
+    written: tuple[RecordingSummary, Any], per_part: tuple[RecordingSummary, Any]
+) -> None:
+    assert not any("etc" in e for e in written[1])  # the shift: ids are values, not paths
+    summary, batches = per_part
+    for part in (P1, NASTY, P3):
+        assert part in summary.entity_paths
+    assert {PART + e for e in PART_ENTITIES} <= {
+        e.replace(NASTY, PART) for e in summary.entity_paths
+    }
     assert NASTY == "/world/parts/..\\/..\\/etc\\/x\\ y"
     assert fixture_entity_path("F/2 [a]") == "/world/fixtures/F\\/2\\ \\[a\\]/nominal"
     # rerun parsed the id as one segment: the file shows exactly the escaped path ...
@@ -142,49 +198,76 @@ def test_untrusted_ids_are_escaped(written: tuple[RecordingSummary, Any]) -> Non
     assert part_entity_path("a/b") != part_entity_path("a") + "/b"
 
 
+def test_one_part_layout_has_a_subtree_per_part(per_part: tuple[RecordingSummary, Any]) -> None:
+    summary, batches = per_part
+    for part in (P1, NASTY):
+        assert {part + e for e in PART_ENTITIES} <= set(summary.entity_paths)
+    assert summary.part_entities == {0: P1, 1: NASTY, 2: P3}
+    assert f"{P3}/nominal/features/measured" in summary.entity_paths
+    for missing in ("actual", "nominal/features/residuals", "paths/corrected"):
+        assert f"{P3}/{missing}" not in summary.entity_paths
+    for entity, n in summary.rows.items():
+        assert sum(b.num_rows for b in batches[entity]) == n, entity
+    # The previous part is cleared (recursively) when the next one starts.
+    assert _column(batches[P1], "Clear:is_recursive") == [[True]]
+    assert _at(batches[P1], "Clear:is_recursive", 1) == [True]
+    (labels,) = _column(batches[f"{P1}/nominal/features/measured"], "Points3D:labels")
+    assert labels == ["hole 0 0.010 mm", "hole 1 0.010 mm", "hole 2 0.010 mm"]
+    (t_w_m,) = _column(batches[f"{P1}/actual"], "Transform3D:translation")
+    np.testing.assert_allclose(t_w_m[0], [998.0, 1.0, 500.0], atol=1e-3)
+
+
 def test_actual_frame_is_T_W_O_times_T_O_M(written: tuple[RecordingSummary, Any]) -> None:
     _, batches = written
     # T_W_O: 90° about z, (1000, 0, 500); T_O_M: identity rotation, t = (1, 2, 0).
-    (t_w_m,) = _column(batches[f"{P1}/actual"], "Transform3D:translation")
+    t_w_m = _at(batches[f"{PART}/actual"], "Transform3D:translation", 0)
     np.testing.assert_allclose(t_w_m[0], [998.0, 1.0, 500.0], atol=1e-3)
-    (q_xyzw,) = _column(batches[f"{P1}/actual"], "Transform3D:quaternion")
+    q_xyzw = _at(batches[f"{PART}/actual"], "Transform3D:quaternion", 0)
     c = math.cos(math.pi / 4)
     np.testing.assert_allclose(q_xyzw[0], [0.0, 0.0, c, c], atol=1e-6)  # xyzw in rerun
-    (t_w_o,) = _column(batches[f"{P1}/nominal"], "Transform3D:translation")
+    t_w_o = _at(batches[f"{PART}/nominal"], "Transform3D:translation", 0)
     np.testing.assert_allclose(t_w_o[0], [1000.0, 0.0, 500.0])
+    assert _at(batches[f"{PART}/nominal"], "TransformAxes3D:axis_length", 0) == [25.0]
+    assert _at(batches[f"{PART}/actual"], "TransformAxes3D:axis_length", 1) == [40.0]
     # The fixture frame carries each of its parts' T_W_O (P-1, then P-3 on `part` only).
     assert len(_column(batches[fixture_entity_path("F1")], "Transform3D:translation")) == 2
 
 
 def test_features_outliers_and_residual_arrows(written: tuple[RecordingSummary, Any]) -> None:
     _, batches = written
-    base = f"{P1}/nominal/features"
+    base = f"{PART}/nominal/features"
     # One label per feature, on the measured point, with the true residual.
-    (labels,) = _column(batches[f"{base}/measured"], "Points3D:labels")
+    labels = _at(batches[f"{base}/measured"], "Points3D:labels", 0)
     assert labels == ["hole 0 0.010 mm", "hole 1 0.010 mm", "hole 2 0.010 mm"]
-    (outliers,) = _column(batches[f"{base}/outliers"], "Points3D:labels")
+    assert len(_at(batches[f"{base}/measured"], "Points3D:positions", 0)) == 3
+    assert _at(batches[f"{base}/measured"], "feature_id", 0) == ["hole 0", "hole 1", "hole 2"]
+    outliers = _at(batches[f"{base}/outliers"], "Points3D:labels", 0)
     assert outliers == ["hole 3 outlier 0.500 mm"]
     assert not _column(batches[f"{base}/nominal"], "Points3D:labels")
-    (nominal,) = _column(batches[f"{base}/nominal"], "Points3D:positions")
+    nominal = _at(batches[f"{base}/nominal"], "Points3D:positions", 0)
     np.testing.assert_allclose(nominal, [[0, 0, 0], [100, 0, 0], [100, 50, 0], [0, 50, 0]])
-    (vectors,) = _column(batches[f"{base}/residuals"], "Arrows3D:vectors")
+    vectors = _at(batches[f"{base}/residuals"], "Arrows3D:vectors", 0)
     np.testing.assert_allclose(vectors[0], [0.01 * 100, 0, 0], rtol=1e-5)  # ×100 by default
+    assert len(vectors) == 4
     assert not _column(batches[f"{base}/residuals"], "Arrows3D:labels")
-    (residuals,) = _column(batches[f"{base}/residuals"], "residual_mm")  # selection panel
+    residuals = _at(batches[f"{base}/residuals"], "residual_mm", 0)  # selection panel
     assert residuals[0] == pytest.approx(0.01)
-    colours = _column(batches[f"{base}/residuals"], "Arrows3D:colors")[0]
+    colours = _at(batches[f"{base}/residuals"], "Arrows3D:colors", 0)
     assert colours[3] != colours[0]  # the outlier's arrow stands out
+    # The next part's rows are its own points, not the first part's.
+    assert len(_at(batches[f"{base}/nominal"], "Points3D:positions", 1)) == 4
 
 
 def test_paths_sorted_and_decimated(written: tuple[RecordingSummary, Any]) -> None:
     summary, batches = written
-    (corrected,) = _column(batches[f"{P1}/paths/corrected"], "LineStrips3D:strips")
+    corrected = _at(batches[f"{PART}/paths/corrected"], "LineStrips3D:strips", 0)
     np.testing.assert_allclose(np.asarray(corrected[0])[:, 0], [1000.5, 1010.5, 1020.5])
-    (nominal,) = _column(batches[f"{P1}/paths/nominal"], "LineStrips3D:strips")
+    nominal = _at(batches[f"{PART}/paths/nominal"], "LineStrips3D:strips", 0)
     np.testing.assert_allclose(np.asarray(nominal[0])[:, 0], [1000, 1010, 1020])
-    (executed,) = _column(batches[f"{P1}/paths/executed"], "LineStrips3D:strips")
+    executed = _at(batches[f"{PART}/paths/executed"], "LineStrips3D:strips", 0)
     strip = np.asarray(executed[0])
     assert strip.shape == (10, 3)
+    assert len(_at(batches[f"{PART}/paths/executed"], "LineStrips3D:strips", 2)[0]) == 10
     np.testing.assert_allclose(strip[[0, -1], 0], [1000.0, 1020.0], rtol=1e-6)  # ends kept
     assert summary.path_decimated
     assert summary.path_samples_total == 110
@@ -219,8 +302,10 @@ def test_series_status_and_timelines(written: tuple[RecordingSummary, Any]) -> N
     # P-3 has no start time: its status row is on `part` only, not at time 0.
     no_time = [b for b in status if "time" not in b.schema.names]
     assert [b.column("part").to_pylist() for b in no_time] == [[2]]
-    # The previous part is cleared when the next one starts.
-    assert _column(batches[P1], "Clear:is_recursive") == [[True]]
+    # The part's identity is on its row of /world/part (its status, label and lineage).
+    assert _at(batches[PART], "status", 1) == ["out_of_tolerance"]
+    assert _at(batches[PART], "label", 2) == ["P-3"]
+    assert _at(batches[PART], "source_sha256", 0) == ["ab" * 32]
 
 
 def test_lineage_property_and_document(written: tuple[RecordingSummary, Any]) -> None:
@@ -266,8 +351,10 @@ def test_nan_geometry_is_skipped(tmp_path: Path) -> None:
     summary = write_recording(
         tmp_path / "nan.rrd", **(t.kwargs() | {"parts": parts}), lineage=LINEAGE
     )
-    bad_entities = [e for e in summary.entity_paths if e.startswith(part_entity_path("bad"))]
-    assert bad_entities == [part_entity_path("bad")]  # info only: nothing can be placed
+    batches = _batches(summary.path)
+    assert _at(batches[PART], "part_id", 9) == ["bad"]  # info only: nothing can be placed
+    for e in PART_ENTITIES[1:]:
+        assert _cleared_at(batches[PART + e], 9), e
     assert _rrd("verify", str(summary.path)).returncode == 0
 
 
@@ -301,18 +388,30 @@ def test_rerun_of_same_part_id_gets_distinct_entity(tmp_path: Path) -> None:
         **(t.kwargs() | {"parts": parts, "features": features}),
         lineage=LINEAGE,
     )
-    second = part_entity_path("P-1#2")
-    assert summary.part_entities[0] == P1
-    assert summary.part_entities[5] == second
     batches = _batches(summary.path)
-    (labels,) = _column(batches[f"{second}/nominal/features/measured"], "Points3D:labels")
+    measured = batches[f"{PART}/nominal/features/measured"]
+    labels = _at(measured, "Points3D:labels", 5)
     assert [x.split()[1] for x in labels] == ["0", "1"]  # its own two points, not P-1's four
-    (first_labels,) = _column(batches[f"{P1}/nominal/features/measured"], "Points3D:labels")
-    assert [x.split()[1] for x in first_labels] == ["0", "1", "2"]
-    assert _column(batches[second], "part_seq") == [[5]]
+    assert [x.split()[1] for x in _at(measured, "Points3D:labels", 0)] == ["0", "1", "2"]
+    assert _at(batches[PART], "label", 5) == ["P-1#2"]
+    assert _at(batches[PART], "part_seq", 5) == [5]
     text = [t for (t,) in _column(batches["/status"], "TextLog:text")]
     assert text[-1].startswith("P-1#2: ok")
     assert _rrd("verify", str(summary.path)).returncode == 0
+    # In the one-part layout each run is its own subtree.
+    traced = write_recording(
+        tmp_path / "runs.rrd",
+        **(t.kwargs() | {"parts": parts, "features": features}),
+        lineage=LINEAGE,
+        layout="part",
+    )
+    second = part_entity_path("P-1#2")
+    assert traced.part_entities[0] == P1
+    assert traced.part_entities[5] == second
+    batches = _batches(traced.path)
+    (labels,) = _column(batches[f"{second}/nominal/features/measured"], "Points3D:labels")
+    assert [x.split()[1] for x in labels] == ["0", "1"]
+    assert _column(batches[second], "part_seq") == [[5]]
 
 
 def test_one_part_gets_the_part_layout(tmp_path: Path, tables: Tables) -> None:
