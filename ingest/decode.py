@@ -11,7 +11,6 @@ from __future__ import annotations
 import functools
 import json
 import math
-import struct
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -25,7 +24,10 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
-from .fastscan import gather_rows
+from .cdr_tf import decode_tf_columnar
+from .columnar import Part, cdr_joint_state, cdr_pose_stamped
+from .jsonscan import json_decoder
+from .protoscan import protobuf_decoder
 from .schema import SCHEMAS, Role
 
 _NS = 1_000_000_000
@@ -41,6 +43,7 @@ class Decoded:
 
     table: pa.Table
     lost: Counter[str] = field(default_factory=Counter)
+    slow: int = 0  # messages that went through the per-message decoder
 
     @property
     def n_lost(self) -> int:
@@ -232,10 +235,9 @@ def _joint_state(msg: Any, style: str, scale: float) -> list[Row]:
             raise MessageError("name and position have different lengths")
         vel = vel if len(vel) == len(names) else [None] * len(names)
         eff = eff if len(eff) == len(names) else [None] * len(names)
-        return [(t, n, float(p), v, e) for n, p, v, e in zip(names, pos, vel, eff, strict=True)]
-    rows: list[Row] = []
-    for j in _get(msg, "joints"):
-        rows.append(
+        rows = [(t, n, float(p), v, e) for n, p, v, e in zip(names, pos, vel, eff, strict=True)]
+    else:
+        rows = [
             (
                 t,
                 _str(j, "name"),
@@ -243,7 +245,10 @@ def _joint_state(msg: Any, style: str, scale: float) -> list[Row]:
                 _num(j, "velocity") if _has(j, "velocity") else None,
                 _num(j, "effort") if _has(j, "effort") else None,
             )
-        )
+            for j in _get(msg, "joints")
+        ]
+    if not all(math.isfinite(r[2]) for r in rows):
+        raise MessageError("non-finite joint position")
     return rows
 
 
@@ -315,308 +320,26 @@ def parser_for(
     return _PARSERS[message_encoding](schema_name, schema_data)
 
 
-# --------------------------------------------------------------------------- columnar CDR
-_POSE_FLOATS = 7
+# --------------------------------------------------------------------------- entry point
 Piece = tuple[
     npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
 ]
+_Fast = Callable[[Piece, str], Part]
 
 
-def _cdr_pose_stamped_columnar(
-    buf: npt.NDArray[np.uint8], starts: npt.NDArray[np.int64], lengths: npt.NDArray[np.int64]
-) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64]] | None:
-    """Decode little-endian CDR PoseStamped payloads in place, or None if irregular.
-
-    Layout after the 4-byte encapsulation header: int32 sec, uint32 nanosec, uint32 frame
-    length L (NUL included), L bytes, padding to 8 (relative to the body), 7 float64.
-    """
-    n = starts.size
-    if n == 0 or lengths.min() < 20:
-        return None
-    # Encapsulation kind CDR_LE is 0x0001 (bytes 00 01).
-    if not (np.all(buf[starts] == 0) and np.all(buf[starts + 1] == 1)):
-        return None
-    head = gather_rows(buf, starts + 4, 12).view("<u4").reshape(n, 3)
-    sec = head[:, 0].view(np.int32).astype(np.int64)
-    nanosec = head[:, 1].astype(np.int64)
-    frame_len = head[:, 2].astype(np.int64)
-    flen = int(frame_len[0])
-    if flen == 0 or not np.all(frame_len == flen):
-        return None
-    float_off = 4 + ((12 + flen + 7) // 8) * 8
-    if np.any(float_off + 8 * _POSE_FLOATS > lengths):
-        return None
-    values = gather_rows(buf, starts + float_off, 8 * _POSE_FLOATS).view("<f8")
-    # Frame ids: one distinct value in practice; decode each distinct byte string once.
-    if flen > 1:
-        raw = gather_rows(buf, starts + 16, flen - 1)
-        first = raw[0]
-        if np.all(raw == first):
-            name = bytes(first).decode("utf-8", "replace")
-            frames = pa.DictionaryArray.from_arrays(
-                pa.array(np.zeros(n, dtype=np.int32)), pa.array([name])
-            ).cast(pa.string())
-        else:
-            uniq, inverse = np.unique(raw, axis=0, return_inverse=True)
-            names = pa.array([bytes(u).decode("utf-8", "replace") for u in uniq])
-            frames = pa.DictionaryArray.from_arrays(
-                pa.array(inverse.ravel().astype(np.int32)), names
-            ).cast(pa.string())
-    else:
-        frames = pa.array([""] * n, pa.string())
-    return sec * _NS + nanosec, frames, values
+def _fast_decoder(
+    role: Role, message_encoding: str, schema_name: str, schema_data: bytes
+) -> _Fast | None:
+    """The columnar decoder for a channel, if its role and encoding have one."""
+    if message_encoding == wk.ENCODING_CDR:
+        return {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state}.get(role)
+    if message_encoding == wk.ENCODING_JSON:
+        return json_decoder(role)
+    if message_encoding == wk.ENCODING_PROTOBUF:
+        return protobuf_decoder(role, schema_name, schema_data)
+    return None
 
 
-def _json_tcp_columnar(
-    pieces: Sequence[Piece],
-) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]] | None:
-    """Foxglove PoseInFrame JSON parsed in bulk by Arrow's JSON reader, or None.
-
-    A newline inside a JSON text can only be white space (strings escape it), so the
-    payloads are joined as newline-delimited JSON after turning their newlines into
-    spaces. Any irregularity (missing field, wrong type) sends the channel to the general
-    path, which names the reason per message.
-    """
-    import io
-
-    import pyarrow.json as pj
-
-    payloads = [
-        buf[s : s + n].tobytes()
-        for buf, starts, lengths, _ in pieces
-        for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)
-    ]
-    if not payloads:
-        return None
-    text = b"\n".join(p.replace(b"\n", b" ") for p in payloads)
-    try:
-        table = pj.read_json(io.BytesIO(text))
-        flat = table.flatten().flatten().flatten()
-        names = [
-            "timestamp.sec",
-            "timestamp.nsec",
-            "pose.position.x",
-            "pose.position.y",
-            "pose.position.z",
-            "pose.orientation.x",
-            "pose.orientation.y",
-            "pose.orientation.z",
-            "pose.orientation.w",
-        ]
-        if flat.num_rows != len(payloads) or any(
-            flat.column(c).null_count for c in [*names, "frame_id"]
-        ):
-            return None
-        sec = flat.column("timestamp.sec").to_numpy().astype(np.int64)
-        nsec = flat.column("timestamp.nsec").to_numpy().astype(np.int64)
-        v = np.column_stack([flat.column(c).cast(pa.float64()).to_numpy() for c in names[2:]])
-        frames = flat.column("frame_id").combine_chunks().cast(pa.string())
-    except (pa.ArrowInvalid, pa.ArrowTypeError, KeyError):
-        return None
-    log_times = np.concatenate([p[3] for p in pieces])
-    return sec * _NS + nsec, frames, v, log_times
-
-
-def _protobuf_tcp_bulk(
-    pieces: Sequence[Piece], schema_name: str, schema_data: bytes
-) -> tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]] | None:
-    """foxglove.PoseInFrame parsed by the upb runtime, fields gathered in one pass.
-
-    Proto3 leaves unset fields at zero: a message without a pose has a zero quaternion and
-    is then counted as lost ("not a unit quaternion"), as the general path would.
-    """
-    try:
-        parse = _protobuf_parser(schema_name, schema_data)
-        probe = parse(b"")
-        probe.timestamp.seconds, probe.pose.position.x, probe.pose.orientation.w  # noqa: B018
-        _ = probe.frame_id
-    except Exception:
-        return None
-    rows: list[tuple[int, int, float, float, float, float, float, float, float]] = []
-    frames: list[str] = []
-    try:
-        for buf, starts, lengths, _ in pieces:
-            mv = memoryview(buf)  # type: ignore[arg-type]  # ndarray is a buffer
-            for s, n in zip(starts.tolist(), lengths.tolist(), strict=True):
-                m = parse(mv[s : s + n])  # type: ignore[arg-type]  # upb takes any buffer
-                ts, pose = m.timestamp, m.pose
-                p, o = pose.position, pose.orientation
-                rows.append((ts.seconds, ts.nanos, p.x, p.y, p.z, o.x, o.y, o.z, o.w))
-                frames.append(m.frame_id)
-    except Exception:
-        return None  # an undecodable payload: the general path names it per message
-    if not rows:
-        return None
-    ints = np.array([r[:2] for r in rows], dtype=np.int64)
-    v = np.array([r[2:] for r in rows], dtype=np.float64)
-    log_times = np.concatenate([p[3] for p in pieces])
-    return ints[:, 0] * _NS + ints[:, 1], pa.array(frames, pa.string()), v, log_times
-
-
-def _tcp_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
-    batches = []
-    for buf, starts, lengths, log_times in pieces:
-        got = _cdr_pose_stamped_columnar(buf, starts, lengths)
-        if got is None:
-            return None
-        batches.append((got[0], got[1], got[2], log_times))
-    return _tcp_table(batches, topic)
-
-
-def _tcp_table(
-    batches: Sequence[
-        tuple[npt.NDArray[np.int64], pa.Array, npt.NDArray[np.float64], npt.NDArray[np.int64]]
-    ],
-    topic: str,
-) -> Decoded:
-    """Canonical TCP rows from (stamp, frame, [x y z qx qy qz qw] in metres, log time)."""
-    lost: Counter[str] = Counter()
-    schema = SCHEMAS[Role.TCP_POSE]
-    if not batches:
-        return Decoded(schema.empty_table(), lost)
-    stamp = np.concatenate([b[0] for b in batches])
-    frames = pa.concat_arrays([b[1] for b in batches])
-    # Column-major once, so that every output column is a contiguous array.
-    v = np.concatenate([b[2] for b in batches]).T.copy()
-    log_times = np.concatenate([b[3] for b in batches])
-    pos = v[:3] * wk.MM_PER_M
-    q = v[3:7]
-    norm = np.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    finite = np.isfinite(pos).all(axis=0) & np.isfinite(norm)
-    unit = finite & (np.abs(norm - 1.0) <= 1e-3)
-    if not finite.all():
-        lost["non-finite coordinates"] += int((~finite).sum())
-    if not unit.all():
-        if (finite & ~unit).any():
-            lost["orientation is not a unit quaternion"] += int((finite & ~unit).sum())
-        pos, q, norm = pos[:, unit], q[:, unit], norm[unit]
-        stamp, log_times = stamp[unit], log_times[unit]
-        frames = frames.filter(pa.array(unit))
-    q = q / norm
-    k = stamp.size
-    cols = [
-        pa.array(log_times),
-        pa.array(stamp),
-        frames,
-        pa.array(pos[0]),
-        pa.array(pos[1]),
-        pa.array(pos[2]),
-        pa.array(q[3]),
-        pa.array(q[0]),
-        pa.array(q[1]),
-        pa.array(q[2]),
-        pa.DictionaryArray.from_arrays(
-            pa.array(np.zeros(k, dtype=np.int32)), pa.array([topic])
-        ).cast(pa.string()),
-    ]
-    return Decoded(pa.Table.from_arrays(cols, schema=schema), lost)
-
-
-def _cdr_layout_joint_state(first: bytes) -> tuple[list[str], int, list[int], list[int]] | None:
-    """Offsets of a little-endian CDR sensor_msgs/JointState: (names, end of the names
-    block, [position, velocity, effort] array offsets, their count words' offsets), or
-    None if it does not parse."""
-
-    def align(o: int, a: int) -> int:
-        return 4 + ((o - 4 + a - 1) // a) * a  # CDR aligns relative to the body (after 4)
-
-    try:
-        if first[:2] != b"\x00\x01":
-            return None
-        o = 12
-        (flen,) = struct.unpack_from("<I", first, o)
-        o += 4 + flen
-        o = align(o, 4)
-        (count,) = struct.unpack_from("<I", first, o)
-        o += 4
-        names = []
-        for _ in range(count):
-            o = align(o, 4)
-            (n,) = struct.unpack_from("<I", first, o)
-            names.append(first[o + 4 : o + 4 + n - 1].decode("utf-8"))
-            o += 4 + n
-        names_end = o
-        arrays, count_at = [], []
-        for _ in range(3):
-            o = align(o, 4)
-            count_at.append(o)
-            (k,) = struct.unpack_from("<I", first, o)
-            o += 4
-            o = align(o, 8)
-            if k != count:
-                return None
-            arrays.append(o)
-            o += 8 * k
-        if o != len(first):
-            return None
-    except (struct.error, UnicodeDecodeError):
-        return None
-    return names, names_end, arrays, count_at
-
-
-def _joint_state_columnar(pieces: Sequence[Piece], topic: str) -> Decoded | None:
-    """sensor_msgs/JointState in CDR, decoded as arrays when every message has the same
-    joint names and array lengths (the usual case): the layout is then fixed."""
-    pieces = [p for p in pieces if p[1].size]
-    if not pieces:
-        return None
-    buf0, s0, l0, _ = pieces[0]
-    first = buf0[int(s0[0]) : int(s0[0] + l0[0])].tobytes()
-    layout = _cdr_layout_joint_state(first)
-    if layout is None:
-        return None
-    names, names_end, arrays, counts = layout
-    n_j = len(names)
-    if n_j == 0:
-        return None
-    length = len(first)
-    # Bytes 12..names_end (frame id, names) and the count words must equal the first's.
-    fixed = np.frombuffer(first, dtype=np.uint8)[12:names_end]
-    stamps, values, times = [], [], []
-    for buf, starts, lengths, log_times in pieces:
-        if not np.all(lengths == length):
-            return None
-        if not np.all(gather_rows(buf, starts + 12, fixed.size) == fixed):
-            return None
-        for c in counts:
-            words = gather_rows(buf, starts + c, 4).view("<u4").ravel()
-            if not np.all(words == n_j):
-                return None
-        if not (np.all(buf[starts] == 0) and np.all(buf[starts + 1] == 1)):
-            return None
-        head = gather_rows(buf, starts + 4, 8).view("<u4").reshape(-1, 2)
-        stamps.append(head[:, 0].view(np.int32).astype(np.int64) * _NS + head[:, 1])
-        values.append(np.stack([gather_rows(buf, starts + a, 8 * n_j).view("<f8") for a in arrays]))
-        times.append(log_times)
-    stamp = np.concatenate(stamps)
-    v = np.concatenate(values, axis=1)  # (3, n_msgs, n_j): position, velocity, effort
-    log_time = np.concatenate(times)
-    n = stamp.size
-    finite = np.isfinite(v[0]).all(axis=1)
-    lost: Counter[str] = Counter()
-    if not finite.all():
-        lost["non-finite joint position"] = int((~finite).sum())
-        v, stamp, log_time = v[:, finite], stamp[finite], log_time[finite]
-        n = stamp.size
-    joint = pa.DictionaryArray.from_arrays(
-        pa.array(np.tile(np.arange(n_j, dtype=np.int32), n)), pa.array(names)
-    ).cast(pa.string())
-    topic_col = pa.DictionaryArray.from_arrays(
-        pa.array(np.zeros(n * n_j, dtype=np.int32)), pa.array([topic])
-    ).cast(pa.string())
-    cols = [
-        pa.array(np.repeat(log_time, n_j)),
-        pa.array(np.repeat(stamp, n_j)),
-        joint,
-        pa.array(v[0].ravel()),
-        pa.array(v[1].ravel()),
-        pa.array(v[2].ravel()),
-        topic_col,
-    ]
-    return Decoded(pa.Table.from_arrays(cols, schema=SCHEMAS[Role.JOINT_STATE]), lost)
-
-
-# --------------------------------------------------------------------------- entry point
 def decode_channel(
     role: Role,
     message_encoding: str,
@@ -624,25 +347,79 @@ def decode_channel(
     schema_data: bytes,
     topic: str,
     pieces: Sequence[Piece],
+    *,
+    columnar: bool = True,
 ) -> Decoded:
-    """Decode all payloads of one channel into the role's canonical table."""
+    """Decode all payloads of one channel into the role's canonical table.
+
+    High-rate channels go through a columnar decoder piece by piece; the messages it
+    leaves (irregular ones) and every message of the other channels go through the
+    per-message decoder, and ``Decoded.slow`` counts them. Rows come out in message order
+    whichever path each message took.
+    """
+    if role is Role.TRANSFORM and message_encoding == wk.ENCODING_CDR and columnar:
+        tf, tf_lost, rest = decode_tf_columnar(list(pieces), topic)
+        if tf.num_rows or tf_lost:
+            if not rest:
+                return Decoded(tf, tf_lost)
+            slow = decode_channel(
+                role, message_encoding, schema_name, schema_data, topic, rest, columnar=False
+            )
+            slow.lost.update(tf_lost)
+            return Decoded(pa.concat_tables([tf, slow.table]), slow.lost, slow.slow)
+    fast = _fast_decoder(role, message_encoding, schema_name, schema_data) if columnar else None
+    if fast is None:
+        whole = _decode_slow(role, message_encoding, schema_name, schema_data, topic, pieces)
+        return Decoded(whole[0], whole[1], sum(p[1].size for p in pieces))
+    tables: list[pa.Table] = []
+    lost: Counter[str] = Counter()
+    n_slow = 0
+    for piece in pieces:
+        n = piece[1].size
+        if n == 0:
+            continue
+        try:
+            part: Part | None = fast(piece, topic)
+        except Exception:  # anything the columnar reader does not model: per message
+            part = None
+        if part is None:
+            table, why, _ = _decode_slow(
+                role, message_encoding, schema_name, schema_data, topic, [piece]
+            )
+            tables.append(table)
+            lost.update(why)
+            n_slow += n
+            continue
+        lost.update(part.lost)
+        if not part.irregular.any():
+            tables.append(part.table)
+            continue
+        which = np.flatnonzero(part.irregular)
+        buf, starts, lengths, log_times = piece
+        sub = (buf, starts[which], lengths[which], log_times[which])
+        table, why, row_msg = _decode_slow(
+            role, message_encoding, schema_name, schema_data, topic, [sub]
+        )
+        lost.update(why)
+        n_slow += which.size
+        order = np.argsort(np.concatenate([part.row_msg, which[row_msg]]), kind="stable")
+        tables.append(pa.concat_tables([part.table, table]).take(pa.array(order)))
+    if not tables:
+        return Decoded(SCHEMAS[role].empty_table(), lost, n_slow)
+    return Decoded(pa.concat_tables(tables) if len(tables) > 1 else tables[0], lost, n_slow)
+
+
+def _decode_slow(
+    role: Role,
+    message_encoding: str,
+    schema_name: str,
+    schema_data: bytes,
+    topic: str,
+    pieces: Sequence[Piece],
+) -> tuple[pa.Table, Counter[str], npt.NDArray[np.int64]]:
+    """The per-message decoder: the rows, the reasons for lost messages, and for each
+    row the index of its message among the pieces' payloads."""
     schema = SCHEMAS[role]
-    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_CDR:
-        fast = _tcp_columnar(pieces, topic)
-        if fast is not None:
-            return fast
-    if role is Role.JOINT_STATE and message_encoding == wk.ENCODING_CDR:
-        joints = _joint_state_columnar(pieces, topic)
-        if joints is not None:
-            return joints
-    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_JSON:
-        bulk = _json_tcp_columnar(pieces)
-        if bulk is not None:
-            return _tcp_table([bulk], topic)
-    if role is Role.TCP_POSE and message_encoding == wk.ENCODING_PROTOBUF:
-        bulk = _protobuf_tcp_bulk(pieces, schema_name, schema_data)
-        if bulk is not None:
-            return _tcp_table([bulk], topic)
     log_times = np.concatenate([p[3] for p in pieces]) if pieces else np.empty(0, np.int64)
     payloads = [
         buf[s : s + n].tobytes()
@@ -654,13 +431,14 @@ def decode_channel(
         parse = _PARSERS[message_encoding](schema_name, schema_data)
     except Exception as exc:  # a broken schema loses the whole channel, with the reason
         lost[f"schema '{schema_name}' unusable: {type(exc).__name__}: {exc}"] = len(payloads)
-        return Decoded(schema.empty_table(), lost)
+        return schema.empty_table(), lost, np.empty(0, np.int64)
     style = _STYLE[message_encoding]
     scale = wk.MM_PER_M if role in wk.METRE_ROLES else 1.0
     extract = _EXTRACT[role]
     rows: list[Row] = []
     row_log_times: list[int] = []
-    for log_time, payload in zip(log_times.tolist(), payloads, strict=True):
+    row_msg: list[int] = []
+    for i, (log_time, payload) in enumerate(zip(log_times.tolist(), payloads, strict=True)):
         try:
             got = extract(parse(payload), style, scale)
         except MessageError as exc:
@@ -671,6 +449,7 @@ def decode_channel(
             continue
         rows.extend(got)
         row_log_times.extend([log_time] * len(got))
+        row_msg.extend([i] * len(got))
     names = [f.name for f in schema if f.name not in ("log_time_ns", "topic")]
     columns: dict[str, Any] = {"log_time_ns": row_log_times}
     if rows:
@@ -680,4 +459,5 @@ def decode_channel(
         for name in names:
             columns[name] = []
     columns["topic"] = [topic] * len(rows)
-    return Decoded(pa.Table.from_pydict(columns, schema=schema), lost)
+    table = pa.Table.from_pydict(columns, schema=schema)
+    return table, lost, np.asarray(row_msg, dtype=np.int64)

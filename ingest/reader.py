@@ -50,6 +50,8 @@ class TopicStats:
     messages_ignored: int
     messages_lost: int
     reasons: tuple[tuple[str, int], ...]
+    # Messages that went through the per-message decoder rather than a columnar one.
+    messages_slow_path: int = 0
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,7 @@ def report_tables(reports: list[FileReport], version: str) -> tuple[pa.Table, pa
                 "messages_ignored": t.messages_ignored,
                 "messages_lost": t.messages_lost,
                 "reasons": "; ".join(f"{n}× {why}" for why, n in t.reasons),
+                "messages_slow_path": t.messages_slow_path,
             }
             for r in reports
             for t in r.topics
@@ -398,6 +401,7 @@ class _Account:
     read: int = 0
     lost: int = 0
     ignored: int = 0
+    slow: int = 0  # messages decoded one by one
     reasons: Counter[str] = field(default_factory=Counter)
     decoder: MappedDecoder | None = None  # a channel selected by the mapping
     ignore_reason: str | None = None
@@ -452,11 +456,13 @@ class _Account:
             pieces,
         )
         self.lost += got.n_lost
+        self.slow += got.slow
         self.reasons.update(got.lost)
         return got.table
 
     def _feed_mapped(self, decoder: MappedDecoder, pieces: list[Piece]) -> pa.Table:
         table, lost, ignored = decoder.decode(pieces)
+        self.slow += sum(p[1].size for p in pieces)  # message paths: one by one
         self.lost += sum(lost.values())
         self.ignored += sum(ignored.values())
         self.reasons.update(lost)
@@ -638,6 +644,7 @@ def _file_report(
                 messages_ignored=acc.ignored,
                 messages_lost=acc.lost + n_chunk_lost,
                 reasons=tuple(sorted(acc.reasons.items(), key=lambda kv: -kv[1])),
+                messages_slow_path=acc.slow,
             )
         )
     # Chunk losses on channels that were never defined anywhere readable.

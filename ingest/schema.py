@@ -168,6 +168,9 @@ TOPIC_REPORT = pa.schema(
         pa.field("messages_ignored", pa.int64(), nullable=False),
         pa.field("messages_lost", pa.int64(), nullable=False),
         pa.field("reasons", pa.string(), nullable=False),
+        # Messages decoded one by one (irregular ones, low-rate roles, mapped channels)
+        # rather than column-wise; null in reports written before it was counted.
+        pa.field("messages_slow_path", pa.int64(), nullable=True),
     ]
 )
 

@@ -1,0 +1,132 @@
+"""JSON TCP poses (``foxglove.PoseInFrame``) parsed in bulk by Arrow's JSON reader.
+
+The payloads of one chunk are laid out as newline-delimited JSON in a copy of the chunk
+buffer (every byte that is not one of the channel's payloads becomes a space, a newline
+before each payload; a newline inside a JSON text can only be white space, so it becomes
+a space too) and read with an explicit schema, extra keys ignored. A message with a
+missing or null field is left to the per-message decoder; when the reader rejects the
+chunk (a malformed or mistyped message), the chunk is halved until the messages it
+rejects are found, and only those go through the per-message decoder.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.json as pj
+
+from .columnar import I64, NS, Mask, Part, Piece, tcp_part
+from .schema import Role
+
+_SMALLEST = 1  # halve a rejected run down to the single messages the reader rejects
+_TS = pa.struct([("sec", pa.int64()), ("nsec", pa.int64())])
+_POSE = pa.struct(
+    [
+        ("position", pa.struct([(k, pa.float64()) for k in "xyz"])),
+        ("orientation", pa.struct([(k, pa.float64()) for k in "xyzw"])),
+    ]
+)
+_POSE_IN_FRAME = pa.schema([("timestamp", _TS), ("frame_id", pa.string()), ("pose", _POSE)])
+_PARSE = pj.ParseOptions(explicit_schema=_POSE_IN_FRAME, unexpected_field_behavior="ignore")
+_READ = pj.ReadOptions(block_size=1 << 22)
+
+
+def _ndjson(buf: np.ndarray, starts: I64, lengths: I64) -> bytes:
+    """The payloads as NDJSON, in one copy of the chunk buffer: the gaps between them
+    (record headers, other channels' records) become spaces."""
+    out = buf.copy()
+    out[out == 10] = 32
+    ends = starts + lengths
+    gap_from = np.concatenate([[0], ends])
+    gap_len = np.concatenate([starts, [buf.size]]) - gap_from
+    total = int(gap_len.sum())
+    if total:
+        off = np.zeros(gap_len.size, dtype=np.int64)
+        np.cumsum(gap_len[:-1], out=off[1:])
+        out[np.arange(total, dtype=np.int64) + np.repeat(gap_from - off, gap_len)] = 32
+    out[np.maximum(starts - 1, 0)] = 10
+    if starts.size and starts[0] == 0:
+        out = np.concatenate([[np.uint8(10)], out])
+    return out.tobytes()
+
+
+def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -> None:
+    buf, starts, lengths, _ = piece
+    try:
+        table = pj.read_json(
+            io.BytesIO(_ndjson(buf, starts[which], lengths[which])),
+            read_options=_READ,
+            parse_options=_PARSE,
+        )
+        if table.num_rows != which.size:
+            raise pa.ArrowInvalid("row count")
+    except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
+        if which.size <= _SMALLEST:
+            return
+        half = which.size // 2
+        _read(piece, which[:half], ok, out)
+        _read(piece, which[half:], ok, out)
+        return
+    ok[which] = True
+    out.append((which, table))
+
+
+def _json_tcp(piece: Piece, topic: str) -> Part:
+    n = piece[1].size
+    ok = np.zeros(n, dtype=bool)
+    got: list[tuple[I64, pa.Table]] = []
+    _read(piece, np.arange(n), ok, got)
+    if not got:
+        return tcp_part(
+            n,
+            ok,
+            np.empty(0, np.int64),
+            pa.array([], pa.string()),
+            np.empty((0, 7)),
+            np.empty(0, np.int64),
+            topic,
+        )
+    which = np.concatenate([w for w, _ in got])
+    flat = pa.concat_tables([t for _, t in got]).flatten().flatten().flatten()
+    names = [
+        "timestamp.sec",
+        "timestamp.nsec",
+        "pose.position.x",
+        "pose.position.y",
+        "pose.position.z",
+        "pose.orientation.x",
+        "pose.orientation.y",
+        "pose.orientation.z",
+        "pose.orientation.w",
+        "frame_id",
+    ]
+    cols = [flat.column(c).combine_chunks() for c in names]
+    valid = np.ones(which.size, dtype=bool)
+    for c in cols:
+        if c.null_count:
+            valid &= c.is_valid().to_numpy(zero_copy_only=False)
+    ok[which[~valid]] = False
+    keep = np.flatnonzero(valid)
+    order = np.argsort(which[keep], kind="stable")
+    rows = keep[order]
+    take = pa.array(rows)
+
+    def num(c: pa.Array) -> np.ndarray:
+        return np.asarray(c.take(take).fill_null(0).to_numpy(zero_copy_only=False))
+
+    sec, nsec = num(cols[0]).astype(np.int64), num(cols[1]).astype(np.int64)
+    v = np.column_stack([num(c).astype(np.float64) for c in cols[2:9]])
+    frames = cols[9].take(take)
+    idx = which[rows]
+    return tcp_part(n, ok, sec * NS + nsec, frames, v, piece[3][idx], topic)
+
+
+_DECODERS: dict[Role, Callable[[Piece, str], Part]] = {Role.TCP_POSE: _json_tcp}
+
+
+def json_decoder(role: Role) -> Callable[[Piece, str], Part] | None:
+    """The bulk decoder for a JSON channel of this role, if there is one."""
+    return _DECODERS.get(role)

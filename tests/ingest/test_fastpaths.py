@@ -1,0 +1,220 @@
+"""Columnar decoders against the per-message decoder, on logs written by real writers.
+
+Every shape a real writer produces (empty arrays, names and frame ids of any length,
+NaN, missing, extra and reordered JSON keys, irregular messages among regular ones) must
+give exactly the canonical table the per-message decoder gives, and the ingest report
+must count the messages that went through the per-message path.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from mcap.writer import CompressionType, Writer
+
+from ingest import wellknown as wk
+from ingest.decode import decode_channel
+from ingest.reader import read_log, scan
+
+T0 = 1_765_000_000_000_000_000
+TOPIC = "/robot/state"
+
+
+def _compare(path: Path) -> dict[str, int]:
+    """Per topic, columnar == per-message (table and reasons); returns slow counts."""
+    raw = scan(path)
+    slow: dict[str, int] = {}
+    for buf in raw.channels.values():
+        schema = raw.schemas[buf.channel.schema_id]
+        role = wk.role_of(schema.encoding, schema.name)
+        assert role is not None
+        args = (role, buf.channel.message_encoding, schema.name, schema.data, buf.channel.topic)
+        fast = decode_channel(*args, buf.pieces)
+        ref = decode_channel(*args, buf.pieces, columnar=False)
+        assert ref.slow == len(buf)
+        assert fast.lost == ref.lost
+        assert fast.table.schema.equals(ref.table.schema)
+        for name in ref.table.column_names:
+            assert _same(fast.table.column(name).to_pylist(), ref.table.column(name).to_pylist())
+        slow[buf.channel.topic] = fast.slow
+    report = read_log(path).report
+    for t in report.topics:
+        assert t.messages_slow_path == slow[t.topic]
+        assert t.messages_read == t.messages_decoded + t.messages_ignored + t.messages_lost
+    return slow
+
+
+def _same(a: list[object], b: list[object]) -> bool:
+    """Equal lists, NaN equal to NaN (as the bits of a decoded NaN are the same)."""
+    nan = [isinstance(x, float) and math.isnan(x) for x in a]
+    return len(a) == len(b) and all(
+        (isinstance(y, float) and math.isnan(y)) if n else x == y and type(x) is type(y)
+        for x, y, n in zip(a, b, nan, strict=True)
+    )
+
+
+def _ros2(path: Path, name: str, messages: list[dict[str, object]], raw: list[bytes] = ()) -> None:
+    from mcap_ros2.writer import Writer as Ros2Writer
+
+    with path.open("wb") as fh:
+        w = Ros2Writer(fh, chunk_size=4096, compression=CompressionType.NONE)
+        schema = w.register_msgdef(name, wk.ROS2_MSGDEFS[name])
+        for i, m in enumerate(messages):
+            w.write_message(TOPIC, schema, m, log_time=T0 + i, publish_time=T0 + i)
+        w.finish()
+    if raw:  # irregular payloads appended on the same channel through the core writer
+        _append_raw(path, name, raw)
+
+
+def _append_raw(path: Path, name: str, raw: list[bytes]) -> None:
+    from mcap.reader import make_reader
+
+    with path.open("rb") as fh:
+        old = [(m.data, m.log_time) for _, _, m in make_reader(fh).iter_messages()]
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=4096, compression=CompressionType.ZSTD)
+        w.start()
+        sid = w.register_schema(name, wk.SCHEMA_ENCODING_ROS2MSG, wk.ROS2_MSGDEFS[name].encode())
+        ch = w.register_channel(TOPIC, wk.ENCODING_CDR, sid)
+        items = old + [(p, T0 + 10**6 + i) for i, p in enumerate(raw)]
+        items.sort(key=lambda x: x[1])
+        for i, (data, t) in enumerate(items):
+            w.add_message(ch, log_time=t, data=data, publish_time=t, sequence=i)
+        w.finish()
+
+
+def _stamp(i: int) -> dict[str, int]:
+    return {"sec": 1_765_000_000 + i // 250, "nanosec": (i % 250) * 4_000_000}
+
+
+def _pose(i: int, q: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)) -> dict:
+    x, y, z, w = q
+    return {
+        "position": {"x": 0.1 * i, "y": -0.2 * i, "z": 0.5 + 1e-3 * i},
+        "orientation": {"x": x, "y": y, "z": z, "w": w},
+    }
+
+
+def test_pose_stamped_any_frame_id_length(tmp_path: Path) -> None:
+    frames = ["", "a", "base", "base_link", "tool0_with_a_long_name", "böse"]
+    msgs = [
+        {"header": {"stamp": _stamp(i), "frame_id": frames[i % len(frames)]}, "pose": _pose(i)}
+        for i in range(600)
+    ]
+    msgs[7]["pose"]["position"]["x"] = math.nan  # lost: non-finite
+    msgs[8]["pose"]["orientation"]["w"] = 0.5  # lost: not a unit quaternion
+    msgs[9]["pose"]["orientation"]["w"] = math.nan
+    path = tmp_path / "pose.mcap"
+    _ros2(path, "geometry_msgs/msg/PoseStamped", msgs, raw=[b"\x00\x01\x00\x00\x01\x02"])
+    assert _compare(path) == {TOPIC: 1}  # only the truncated payload, one by one
+
+
+def test_joint_state_empty_and_varying(tmp_path: Path) -> None:
+    six = [f"joint_{k}" for k in range(1, 7)]
+    msgs = []
+    for i in range(400):
+        names = six if i % 3 else ["a", "rail_axis", "j"]
+        n = len(names)
+        msgs.append(
+            {
+                "header": {"stamp": _stamp(i), "frame_id": "x" * (i % 5)},
+                "name": names,
+                "position": [0.01 * i + k for k in range(n)],
+                "velocity": [] if i % 2 else [0.1 * k for k in range(n)],
+                "effort": [] if i % 5 else [1.0] * (n - 1),  # a short effort: nulls
+            }
+        )
+    msgs[11]["position"][2] = math.nan  # lost: non-finite joint position
+    msgs[12]["velocity"] = [math.nan] * len(msgs[12]["name"])  # kept: NaN velocity
+    msgs[13]["position"] = [0.0]  # lost, one by one: fewer positions than names
+    msgs[14]["name"], msgs[14]["position"] = [], []  # no joints: no rows
+    path = tmp_path / "joints.mcap"
+    _ros2(path, "sensor_msgs/msg/JointState", msgs)
+    assert _compare(path) == {TOPIC: 1}
+    report = read_log(path).report
+    assert report.messages_lost == 2
+
+
+def _json_log(path: Path, payloads: list[bytes]) -> None:
+    with path.open("wb") as fh:
+        w = Writer(fh, chunk_size=4096, compression=CompressionType.ZSTD)
+        w.start()
+        name = "foxglove.PoseInFrame"
+        sid = w.register_schema(name, "jsonschema", wk.json_schema_bytes(name))
+        ch = w.register_channel(TOPIC, "json", sid)
+        for i, data in enumerate(payloads):
+            w.add_message(ch, log_time=T0 + i, data=data, publish_time=T0 + i, sequence=i)
+        w.finish()
+
+
+def _pif(i: int) -> dict:
+    return {
+        "timestamp": {"sec": 1_765_000_000 + i, "nsec": i * 1000},
+        "frame_id": "base",
+        "pose": _pose(i, (0.0, 0.0, math.sin(i), math.cos(i))),
+    }
+
+
+def test_json_shapes(tmp_path: Path) -> None:
+    payloads = []
+    for i in range(500):
+        m = _pif(i)
+        if i % 7 == 0:  # another key order, white space, newlines
+            m = {"pose": m["pose"], "frame_id": "tool\n0", "timestamp": m["timestamp"]}
+            payloads.append(json.dumps(m, indent=1).encode())
+            continue
+        if i % 11 == 0:
+            m["extra"] = {"anything": [1, 2, "x"]}
+        payloads.append(json.dumps(m, separators=(",", ":")).encode())
+    missing = _pif(1000)
+    del missing["pose"]["orientation"]["w"]
+    payloads[20] = json.dumps(missing).encode()  # one by one: lost, missing field
+    nan = _pif(1001)
+    nan["pose"]["position"]["y"] = math.nan
+    payloads[21] = json.dumps(nan).encode()  # NaN: lost as non-finite, either path
+    payloads[22] = b'{"timestamp": {"sec": 1.5, "nsec": 0}}'  # not integers
+    payloads[23] = b"not json"
+    path = tmp_path / "tcp.json.mcap"
+    _json_log(path, payloads)
+    slow = _compare(path)[TOPIC]
+    assert slow == 3  # 20 (missing w), 22 (float seconds), 23; NaN (21) is read in bulk
+    assert read_log(path).report.messages_lost == 4
+
+
+def test_protobuf_shapes(tmp_path: Path) -> None:
+    from mcap_protobuf.writer import Writer as PbWriter
+
+    cls = wk.protobuf_class("foxglove.PoseInFrame")
+    path = tmp_path / "tcp.pb.mcap"
+    with path.open("wb") as fh:
+        w = PbWriter(fh, chunk_size=4096, compression=CompressionType.ZSTD)
+        for i in range(300):
+            m = cls()
+            m.frame_id = ["", "base", "Werkstück"][i % 3]
+            m.timestamp.seconds, m.timestamp.nanos = 1_765_000_000 + i, i
+            p, q = m.pose.position, m.pose.orientation
+            p.x, p.y, p.z = 0.0, 0.001 * i, -1.0 * (i % 2)  # zeros are not on the wire
+            q.x, q.y, q.z, q.w = (0.0, 0.0, 0.0, 1.0) if i % 4 else (0.0, 0.0, 0.0, 0.0)
+            w.write_message(TOPIC, m, log_time=T0 + i, publish_time=T0 + i)
+        w.finish()
+    assert _compare(path) == {TOPIC: 0}
+    assert read_log(path).report.messages_lost == 75  # the zero quaternions
+
+
+@pytest.mark.parametrize("encoding", ["ros2", "json", "protobuf"])
+def test_simulated_log_counts_slow_path(tmp_path: Path, encoding: str) -> None:
+    from ingest.writer import write_log
+    from tests.ingest.conftest import small_tables
+
+    path = tmp_path / f"small.{encoding}.mcap"
+    write_log(small_tables(), path, encoding)
+    report = read_log(path).report
+    by_role = {t.role: t for t in report.topics}
+    assert by_role[wk.Role.TCP_POSE].messages_slow_path == 0
+    joints = by_role[wk.Role.JOINT_STATE]
+    assert joints.messages_slow_path == (0 if encoding == "ros2" else joints.messages_read)
+    for role in (wk.Role.PART_EVENT, wk.Role.FEATURE, wk.Role.PROGRAM):  # low rate
+        assert by_role[role].messages_slow_path == by_role[role].messages_read > 0
