@@ -20,7 +20,6 @@ from correct.schema import Provenance, Status
 from ingest.mapping import LogMapping
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
-from replay import write_recording
 
 from . import __version__
 from .controllers import ROBOT_PROGRAMS_DATASET, ProgramFiles, merge_programs
@@ -201,6 +200,10 @@ def process_log(
             stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
             rel = f"recordings/{stem}-{sha[:12]}.rrd"
             scratch = tx.scratch_path(rel)
+            # Here, not at the top: rerun takes ~0.5 s to import, a run without a
+            # recording need not pay it.
+            from replay import write_recording
+
             write_recording(
                 scratch,
                 parts=combined.parts,
