@@ -17,8 +17,18 @@ what the free parameters need) are ``insufficient_points`` with method ``none``.
 whose scaled normal matrix has a condition number above ``max_condition`` is
 ``degenerate`` ("ill-conditioned").
 
-Parts with the same settings and the same number of points are solved together, in
-one batched call per group.
+A part with any surface point (a feature with a normal, shared/CONTRACT.md "Surface
+points") is fitted by :func:`~correct.solvers.surface.lsq_surface` whatever the method,
+which solves the parameters its features determine; the method's locks (``B`` for
+``two_point`` and ``lsq5``, the paper's model; ``A, B`` for ``z_rotation``; the
+rotations for ``translation``) and ``lock`` are held at 0 on top of that. One feature
+is enough. With outlier rejection (``reject_outliers``) such parts go through
+:func:`~correct.solvers.surface.robust_surface`, which tests only features that can be
+left out and predicted by the others and notes a part where none can. Parts without
+surface points are solved exactly as before.
+
+Parts with the same settings, the same number of points and the same kind (with or
+without surface points) are solved together, in one batched call per group.
 """
 
 from __future__ import annotations
@@ -34,6 +44,7 @@ from correct.config import _METHOD_LOCKS, CorrectConfig, _check_method
 from correct.geometry import apply
 from correct.schema import Method
 from correct.solvers import PoseFit, free_params, lsq5, lsq6, lsq_constrained, robust, two_point
+from correct.solvers.surface import lsq_surface, robust_surface
 from correct.tables import F64, I64, Bool, _codes
 
 
@@ -48,6 +59,12 @@ class _Setup:
     @property
     def free(self) -> tuple[bool, ...]:
         return free_params((*_METHOD_LOCKS.get(self.method, ()), *self.lock))
+
+    @property
+    def surface_locks(self) -> tuple[str, ...]:
+        """What a part with surface points holds at 0 beyond what its features leave open."""
+        model = ("B",) if self.method in ("two_point", "lsq5") else ()
+        return tuple(dict.fromkeys((*model, *_METHOD_LOCKS.get(self.method, ()), *self.lock)))
 
     @property
     def need(self) -> int:
@@ -119,6 +136,8 @@ class _Solution:
     chi2: F64 = field(init=False)
     locked: npt.NDArray[np.object_] = field(init=False)
     need: I64 = field(init=False)
+    solved: Bool = field(init=False)
+    note: npt.NDArray[np.object_] = field(init=False)
 
     def __post_init__(self) -> None:
         p, f = self.n_parts, self.n_feat
@@ -142,6 +161,8 @@ class _Solution:
         self.chi2 = np.full(p, np.nan)
         self.locked = np.full(p, "", dtype=object)
         self.need = np.zeros(p, dtype=np.int64)
+        self.solved = np.zeros((p, 6), dtype=bool)
+        self.note = np.full(p, "", dtype=object)
 
     def store(
         self, parts: I64, rows: I64, fit: PoseFit, nom: F64, meas: F64, used_cols: int | None
@@ -162,6 +183,8 @@ class _Solution:
         self.condition[parts] = fit.condition
         self.chi2[parts] = fit.chi2_reduced
         self.locked[parts] = ",".join(fit.locked)
+        self.solved[parts] = fit.solved
+        self.note[parts] = np.array(fit.notes, dtype=object)
         if used_cols is None:
             fitted, resid, outlier = fit.fitted, fit.residual_mm, fit.outlier
         else:
@@ -217,12 +240,20 @@ def _solve(
     measured: F64,
     sigma: F64,
     n_feat: int,
+    normal: F64 | None = None,
 ) -> _Solution:
+    """``normal``: ``(n_feat, 3)`` unit normals of surface points, NaN for points."""
     sol = _Solution(counts.size, n_feat)
     needs = np.array([st.need for st in setups], dtype=np.int64)
     sol.need[:] = needs[setup_of_part]
+    if normal is None:
+        normal = np.full((n_feat, 3), np.nan)
+    is_surface = np.all(np.isfinite(normal), axis=1)
+    owner = np.repeat(np.arange(counts.size), counts)
+    has_surface = np.bincount(owner[is_surface], minlength=counts.size) > 0
+    sol.need[has_surface] = 1
     sol.insufficient[:] = counts < sol.need
-    group = setup_of_part * (int(counts.max(initial=0)) + 1) + counts
+    group = (setup_of_part * (int(counts.max(initial=0)) + 1) + counts) * 2 + has_surface
     for g in np.unique(group[~sol.insufficient]).tolist():
         parts = np.flatnonzero((group == g) & ~sol.insufficient)
         setup = setups[int(setup_of_part[parts[0]])]
@@ -231,6 +262,18 @@ def _solve(
         nom, meas, sig = nominal[rows], measured[rows], sigma[rows]
         used_cols: int | None = None
         fit: PoseFit
+        if g % 2:
+            locks = setup.surface_locks
+            if config.reject_outliers:
+                fit = robust_surface(nom, meas, sig, normal[rows], lock=locks,
+                                     k_sigma=setup.outlier_k_sigma,
+                                     floor_mm=config.outlier_floor_mm,
+                                     max_condition=config.max_condition)  # fmt: skip
+            else:
+                fit = lsq_surface(nom, meas, sig, normal[rows], lock=locks,
+                                  max_condition=config.max_condition)  # fmt: skip
+            sol.store(parts, rows, fit, nom, meas, None)
+            continue
         if setup.method == "two_point" or (setup.method == "auto" and not setup.lock and k == 2):
             fit = two_point(
                 nom[:, :2],

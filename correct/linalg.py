@@ -17,6 +17,9 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "cholesky_inverse",
+    "cholesky_planes",
+    "cholesky_solve",
     "horn_quaternion",
     "inverse_small_spd",
     "largest_eigenvalue_sym3",
@@ -277,4 +280,65 @@ def _adj4_sym(
     for i, row in enumerate(rows):
         for j, value in enumerate(row):
             out[i, j] = value
+    return out
+
+
+# --------------------------------------------------------------------------- p × p SPD
+
+
+def cholesky_planes(h: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
+    """Lower Cholesky factor of symmetric positive definite planes ``(p, p, n)``.
+
+    An unrolled Cholesky–Banachiewicz over the entries (``p`` up to 6 here), each step
+    one vector operation over the batch: LAPACK's batched ``cholesky`` costs about 0.5 µs
+    per 6×6 matrix, this a few tens of nanoseconds. A pivot at most ``rtol`` times the
+    largest diagonal entry (or not finite) flags the matrix as singular; its factor is
+    then that of the matrix with the pivot replaced by 1 (finite, not meaningful).
+    """
+    p, _, n = h.shape
+    low = np.zeros_like(h)
+    scale = np.max(np.stack([h[i, i] for i in range(p)]), axis=0) if p else np.ones(n)
+    singular = ~(scale > 0.0)
+    for j in range(p):
+        d = h[j, j] - sum((low[j, k] * low[j, k] for k in range(j)), np.zeros(n))
+        bad = ~(d > rtol * scale)
+        singular |= bad
+        ljj = np.sqrt(np.where(bad, 1.0, d))
+        low[j, j] = ljj
+        inv = 1.0 / ljj
+        for i in range(j + 1, p):
+            acc = h[i, j] - sum((low[i, k] * low[j, k] for k in range(j)), np.zeros(n))
+            low[i, j] = acc * inv
+    return low, singular
+
+
+def cholesky_solve(low: F64, b: F64) -> F64:
+    """``x`` with ``L Lᵀ x = b`` for planes ``L`` ``(p, p, n)`` and ``b`` ``(p, n)``."""
+    p = low.shape[0]
+    y = np.empty_like(b)
+    for i in range(p):
+        y[i] = (b[i] - sum((low[i, k] * y[k] for k in range(i)), np.zeros_like(b[i]))) / low[i, i]
+    x = np.empty_like(b)
+    for i in reversed(range(p)):
+        acc = y[i] - sum((low[k, i] * x[k] for k in range(i + 1, p)), np.zeros_like(b[i]))
+        x[i] = acc / low[i, i]
+    return x
+
+
+def cholesky_inverse(low: F64) -> F64:
+    """``(L Lᵀ)⁻¹`` as planes ``(p, p, n)`` from the factor ``L``."""
+    p, _, n = low.shape
+    inv_l = np.zeros_like(low)  # L⁻¹, lower triangular
+    for j in range(p):
+        inv_l[j, j] = 1.0 / low[j, j]
+        for i in range(j + 1, p):
+            acc = sum((low[i, k] * inv_l[k, j] for k in range(j, i)), np.zeros(n))
+            inv_l[i, j] = -acc / low[i, i]
+    out = np.empty_like(low)
+    for i in range(p):
+        for j in range(i + 1):
+            # (L⁻ᵀ L⁻¹)_ij = Σ_k≥max(i,j) L⁻¹_ki L⁻¹_kj
+            out[i, j] = out[j, i] = sum(
+                (inv_l[k, i] * inv_l[k, j] for k in range(i, p)), np.zeros(n)
+            )
     return out

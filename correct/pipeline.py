@@ -27,7 +27,12 @@ parts' own rule is in :mod:`correct.parts`, the methods' in :mod:`correct.dispat
   program. Every sample in the window gets a row.
 - **Status** precedence: incomplete > insufficient_points > degenerate >
   out_of_tolerance > ok; ``status_reason`` lists every finding in that order,
-  separated by ``"; "``.
+  separated by ``"; "``, then the solver's notes (which change no status: a part of
+  surface points without the redundancy to test for outliers says so).
+- **Surface points** (a feature with ``normal_x/y/z``): ``features/kind`` is
+  ``surface``, ``residual_mm`` the signed distance from the fitted face;
+  ``parts/dofs`` names the parameters solved for every method
+  (:mod:`correct.dispatch`).
 """
 
 from __future__ import annotations
@@ -46,7 +51,8 @@ from correct.dispatch import _setups, _solve
 from correct.geometry import apply, matrix_to_quat, quat_multiply, quat_normalize, quat_to_matrix
 from correct.parts import _find_parts
 from correct.path import path_deviation
-from correct.schema import Provenance, Status
+from correct.schema import FeatureKind, Provenance, Status
+from correct.solvers.surface import dofs_text
 from correct.tables import (
     Bool,
     _asof,
@@ -138,8 +144,13 @@ def correct_log(
     nominal = _xyz(feats, "nominal_")[f_rows]
     measured = _xyz(feats, "measured_")[f_rows]
     sigma = _f(feats, "sigma_mm")[f_rows]
+    normal = np.stack([_f(feats, f"normal_{c}") for c in "xyz"], axis=-1).reshape(-1, 3)[f_rows]
+    is_surface = np.all(np.isfinite(normal), axis=1)
+    normal[~is_surface] = np.nan  # a partly null normal is no normal: a point feature
     setups, setup_of_part = _setups(cfg, program_id, fixture_id)
-    sol = _solve(cfg, setups, setup_of_part, counts, offsets, nominal, measured, sigma, f_rows.size)
+    sol = _solve(
+        cfg, setups, setup_of_part, counts, offsets, nominal, measured, sigma, f_rows.size, normal
+    )
 
     # ---- calibration T_W_O
     tf = t[Role.TRANSFORM]
@@ -275,6 +286,8 @@ def correct_log(
             ),
         )
     )
+    noted = sol.note != ""
+    findings.append((noted, sol.note[noted].astype(str)))
     status = np.full(n_parts, Status.OK.value, dtype=object)
     for flag, st in (
         (out_of_tol, Status.OUT_OF_TOLERANCE),
@@ -320,6 +333,7 @@ def correct_log(
         "fit_rms_mm": _f64_col(sol.fit_rms),
         "fit_max_mm": _f64_col(sol.fit_max),
         "dof_locked": pa.array(sol.locked, type=pa.string()),
+        "dofs": pa.array(dofs_text(sol.solved & sol.has_solution[:, None]), type=pa.string()),
         "condition_number": _f64_col(sol.condition),
         "chi2_reduced": _f64_col(sol.chi2),
         "path_rms_mm": _f64_col(path_rms),
@@ -355,6 +369,13 @@ def correct_log(
         "fitted_z_mm": _f64_col(sol.fitted[:, 2]),
         "residual_mm": _f64_col(sol.residual_mm),
         "outlier": pa.array(sol.outlier, type=pa.bool_()),
+        "kind": pa.array(
+            np.where(is_surface, FeatureKind.SURFACE.value, FeatureKind.POINT.value),
+            type=pa.string(),
+        ),
+        "normal_x": _f64_col(normal[:, 0]),
+        "normal_y": _f64_col(normal[:, 1]),
+        "normal_z": _f64_col(normal[:, 2]),
     }
     features_table = _table(out.FEATURES, features_cols, f_rows.size, provenance)
 

@@ -29,7 +29,16 @@ class Method(StrEnum):
     LSQ6 = "lsq6"
     Z_ROTATION = "z_rotation"  # rotation about z and translation
     TRANSLATION = "translation"  # translation only
+    # Mixed point / surface least squares: the parameters the features determine.
+    SURFACE = "surface"
     NONE = "none"
+
+
+class FeatureKind(StrEnum):
+    """``features/kind``: how many equations a feature gives (shared/CONTRACT.md)."""
+
+    POINT = "point"
+    SURFACE = "surface"
 
 
 class Provenance(NamedTuple):
@@ -63,7 +72,9 @@ PARTS = pa.schema(
         _s("program_id"),
         _s("fixture_id"),
         _s("status"),
-        _s("status_reason"),  # "" when ok; otherwise names the gate or the geometry
+        # "" when ok; otherwise names the gate or the geometry. Notes that do not change
+        # the status follow the findings (e.g. "no outlier test: ..." without redundancy).
+        _s("status_reason"),
         _s("method"),
         pa.field("n_points", pa.int64(), nullable=False),
         pa.field("n_outliers", pa.int64(), nullable=False),
@@ -89,6 +100,10 @@ PARTS = pa.schema(
         _f("fit_max_mm", "mm"),
         # Parameters held at 0 by the method ("B" for the paper's model), comma-separated.
         _s("dof_locked", nullable=True),
+        # The solved parameters among A, C, B, px, py, pz, in that order, joined by ","
+        # (shared/CONTRACT.md, "Surface points"); the others are held at 0 with null
+        # sigmas. Null when the part has no solution.
+        _s("dofs", nullable=True),
         # Condition number of the fit's scaled normal matrix (1 = well spread points).
         _f("condition_number"),
         # Σ (residual / sigma_mm)² / degrees of freedom; ≈ 1 when the sigmas are right.
@@ -126,8 +141,16 @@ FEATURES = pa.schema(
         _f("fitted_x_mm", "mm"),  # R · nominal + t, in {O}
         _f("fitted_y_mm", "mm"),
         _f("fitted_z_mm", "mm"),
-        _f("residual_mm", "mm"),  # |measured - fitted|; null when the part has no solution
+        # Point: |measured - fitted|. Surface point: the signed distance of the measured
+        # point from the fitted face along R·n (positive out of the material), and
+        # fitted_* is its foot on that face. Null when the part has no solution.
+        _f("residual_mm", "mm"),
         pa.field("outlier", pa.bool_(), nullable=False),
+        _s("kind", nullable=True),  # "point" or "surface" (null in tables from before it)
+        # A surface point's unit normal in the workpiece frame; null for a point.
+        _f("normal_x"),
+        _f("normal_y"),
+        _f("normal_z"),
         *PROVENANCE_FIELDS,
     ]
 )

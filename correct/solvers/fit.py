@@ -81,7 +81,14 @@ class PoseFit:
         chi2_reduced: ``(n,)`` ``Σ (r_i/σ_i)² / (3 k_used - n_free)`` over the points
             used; about 1 when the sigmas are realistic. NaN with unknown sigmas or no
             redundancy.
-        locked: the parameters held at 0 (``"B"`` for the paper's model).
+        locked: the parameters held at 0 for every part by the method and its locks
+            (``"B"`` for the paper's model).
+        solved: ``(n, 6)`` per part, in :data:`PARAMS` order, the parameters the fit
+            determined (all False where degenerate). The method's free parameters for
+            the point solvers; for :func:`~correct.solvers.surface.lsq_surface` the ones
+            the part's features determine.
+        notes: ``n`` strings, ``""`` unless the fit has something to say about a part
+            that is not a failure (e.g. no redundancy for the outlier test).
     """
 
     method: Method
@@ -101,6 +108,8 @@ class PoseFit:
     condition: F64
     chi2_reduced: F64
     locked: tuple[str, ...]
+    solved: Bool
+    notes: tuple[str, ...]
 
     @property
     def n_parts(self) -> int:
@@ -380,6 +389,8 @@ def _finish(
         condition=condition,
         chi2_reduced=np.where(none, np.nan, chi2),
         locked=_locked(free),
+        solved=np.asarray(free, dtype=bool)[None, :] & ~bad[:, None],
+        notes=("",) * bad.size,
     )
 
 
@@ -409,14 +420,14 @@ def _in_chunks(n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
         return solve(slice(None))
     joined: dict[str, object] = {}
     planes: dict[str, npt.NDArray[np.generic]] = {}
-    reasons: list[str] = []
+    texts: dict[str, list[str]] = {"reason": [], "notes": []}
     for lo in range(0, n, _CHUNK):
         fit = solve(slice(lo, lo + _CHUNK))
         hi = lo + fit.n_parts
         for f in dataclasses.fields(PoseFit):
             value = getattr(fit, f.name)
-            if f.name == "reason":
-                reasons.extend(value)
+            if f.name in texts:
+                texts[f.name].extend(value)
             elif not isinstance(value, np.ndarray):
                 joined.setdefault(f.name, value)
             elif f.name in planes or (
@@ -435,5 +446,6 @@ def _in_chunks(n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
                 out[lo:hi] = value
     for name, plane in planes.items():
         joined[name] = plane.T
-    joined["reason"] = tuple(reasons)
+    for name, values in texts.items():
+        joined[name] = tuple(values)
     return PoseFit(**joined)  # type: ignore[arg-type]

@@ -1,0 +1,651 @@
+"""Mixed point / surface weighted least squares, and which parameters the features determine.
+
+shared/CONTRACT.md, "Surface points": a point feature gives three equations,
+``m - (R p + t) = 0``; a surface point (a feature with a unit normal ``n`` in the
+workpiece frame, as a touch probe or a 1-D search measures it) gives one,
+``(m - (R p + t)) · (R n) = 0``. Each equation is weighted by ``1/σ²`` of its feature
+(equal weights when a used feature's σ is unknown, as in :func:`~correct.solvers.lsq6`).
+
+**The equations in the workpiece frame.** With ``q = Rᵀ (m - t)`` (the measured point
+in ``{M}``) a surface residual is ``r = (q - p) · n``; with the body axes ``f_a``
+(``∂R/∂θ_a = R [f_a]×``, :func:`~correct.solvers.uncertainty._body_axes`) its
+derivatives are ``∂r/∂θ_a = -f_a · (q × n)`` and ``∂r/∂t = -R n``: the line through
+the contact point along the normal, in Plücker form — only the contact's distance from
+the face enters, wherever on the face the search touched. A point's three equations
+sum to closed forms in its moments (``Σ w (|p|² I - p pᵀ)``, ``[Σ w p]× Rᵀ``, ...), so
+an iteration costs the same per feature whatever its kind. Gauss-Newton on the six
+parameters ``θ = (A, C, B)`` (``R = Rz(C) · Rx(A) · Ry(B)``) and ``t = (px, py, pz)``,
+from the identity, or from :func:`~correct.solvers.lsq6` on the part's point features
+when it has three or more; the 6×6 normal equations are solved by an unrolled batched
+Cholesky (:func:`~correct.linalg.cholesky_planes`), no LAPACK call per part.
+
+**Identifiability** (:func:`_identify`): the normal matrix at the identity, scaled per
+unit weight with the rotations times the RMS radius ``L`` of the contact points (1 on
+the diagonal for a well spread cloud), is reduced column by column in the order
+*translations first* — at each step the free translation with the largest remaining
+Schur complement (pivoting: the axis closest to the measured normals) — *then C, A, B*.
+A parameter is solved when its Schur complement given the parameters already chosen
+exceeds ``rank_tol`` (default 1e-6: its 1-σ would otherwise be more than 1000 times that
+of a well spread cloud of the same size); the others are held at 0. This is the
+contract's rule: where a choice remains, rotations are held before translations, ``B``
+first, then ``A``, then ``C``. The number solved is the Jacobian's rank to that
+tolerance. A part whose features determine none of the free parameters is
+``degenerate``; its numbers are NaN, never a guess.
+
+The solved block then has to pass the same gates as every fit: a singular or
+``max_condition``-exceeding normal matrix is ``degenerate``. Its condition number (the
+scaled solved block at the solution) is estimated by power iteration on the block and on
+its inverse (a lower bound, within a few per cent for these matrices), with the solved
+translations taken at the contact points' centroid as :func:`~correct.solvers.lsq6`
+reports it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from correct.errors import InputShapeError
+from correct.linalg import cholesky_inverse, cholesky_planes, cholesky_solve
+from correct.schema import Method
+from correct.solvers.fit import (
+    _SIGMA_FLOOR_MM,
+    DEFAULT_MAX_CONDITION,
+    F64,
+    PARAMS,
+    Bool,
+    Obj,
+    PoseFit,
+    _check_mask,
+    _check_points,
+    _cross,
+    _flag,
+    _in_chunks,
+    _locked,
+    _matvec,
+    _no_reasons,
+    _quat_planes,
+    _rot_planes,
+    _sigma_known,
+    _weights,
+    free_params,
+)
+from correct.solvers.lsq import lsq6
+from correct.solvers.uncertainty import _body_axes
+
+__all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "surface_mask"]
+
+DEFAULT_RANK_TOL = 1e-6
+# Rotations in the order they are kept (the contract holds B first, then A, then C).
+_KEEP_ROTATIONS = (1, 0, 2)
+_ITERATIONS = 30
+_STEP_ATOL = 1e-13  # rad and mm: Gauss-Newton has converged below this
+_POWER_STEPS = 14
+_NORMAL_MIN = 1e-9
+
+
+def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
+    """Unit normals ``(n, k, 3)`` (0 for point features) and the ``(n, k)`` surface flags.
+
+    A feature whose normal has any NaN component is a point feature.
+    """
+    n, k = shape
+    if normal is None:
+        return np.zeros((n, k, 3)), np.zeros((n, k), dtype=bool)
+    nn = np.asarray(normal, dtype=np.float64)
+    if nn.shape != (n, k, 3):
+        raise InputShapeError("normal", f"shape {(n, k, 3)} (NaN for point features)", nn.shape)
+    surf = np.all(np.isfinite(nn), axis=-1)
+    length = np.linalg.norm(np.where(surf[..., None], nn, 0.0), axis=-1)
+    if np.any(surf & ~(length > _NORMAL_MIN)):
+        raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
+    unit = np.where(surf[..., None], nn / np.where(surf, length, 1.0)[..., None], 0.0)
+    return unit, surf
+
+
+def dofs_text(solved: Bool) -> list[str | None]:
+    """``parts/dofs`` of ``(n, 6)`` flags: the solved names joined by ``,``; None if none."""
+    names = np.array(PARAMS, dtype=object)
+    return [",".join(names[row]) if row.any() else None for row in np.asarray(solved, bool)]
+
+
+@dataclass(frozen=True)
+class _Stats:
+    """What the iterations need of one chunk, as planes (batch axis last)."""
+
+    w: F64  # (k, n) weights of the used features
+    ws: F64  # (k, n) weights of the used surface points
+    nt: F64  # (3, k, n) nominal points
+    mt: F64  # (3, k, n) measured points
+    nn: F64  # (3, k, n) unit normals, 0 for point features
+    surf: Bool  # (k, n)
+    any_surface: bool
+    wsum: F64  # (n,)
+    wp: F64  # (n,) Σ w of the point features
+    s1: F64  # (3, n) Σ w p over point features
+    cp: F64  # (3, 3, n) Σ w (|p|² I - p pᵀ) over point features
+    m1: F64  # (3, n) Σ w m over point features
+    m2: F64  # (3, 3, n) Σ w p mᵀ over point features
+    n2: F64  # (3, 3, n) Σ w n nᵀ over surface points
+    known: Bool  # (n,) every used feature has a known sigma
+    n_eq: F64  # (n,) equations used: 3 per point, 1 per surface point
+
+
+def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _Stats:
+    w = np.ascontiguousarray(_weights(sig, used).T)
+    surf_t = np.ascontiguousarray(surf.T)
+    nt = np.ascontiguousarray(nom.transpose(2, 1, 0))
+    mt = np.ascontiguousarray(meas.transpose(2, 1, 0))
+    nnt = np.ascontiguousarray(nn.transpose(2, 1, 0))
+    wpt = np.where(surf_t, 0.0, w)
+    ws = np.where(surf_t, w, 0.0)
+    s1 = np.einsum("kn,ikn->in", wpt, nt)
+    s2 = np.einsum("kn,ikn,jkn->ijn", wpt, nt, nt)
+    cp = -s2
+    tr = s2[0, 0] + s2[1, 1] + s2[2, 2]
+    for i in range(3):
+        cp[i, i] += tr
+    return _Stats(
+        w=w,
+        ws=ws,
+        nt=nt,
+        mt=mt,
+        nn=nnt,
+        surf=surf_t,
+        any_surface=bool(np.any(surf_t & (w > 0.0))),
+        wsum=w.sum(axis=0),
+        wp=wpt.sum(axis=0),
+        s1=s1,
+        cp=cp,
+        m1=np.einsum("kn,ikn->in", wpt, mt),
+        m2=np.einsum("kn,ikn,jkn->ijn", wpt, nt, mt),
+        n2=np.einsum("kn,ikn,jkn->ijn", ws, nnt, nnt),
+        known=_sigma_known(sig, used),
+        n_eq=np.asarray(np.sum(np.where(used, np.where(surf, 1.0, 3.0), 0.0), axis=1)),
+    )
+
+
+def _mm(a: F64, b: F64) -> F64:
+    """Planes matrix product ``a @ b``."""
+    out: F64 = np.einsum("ijn,jkn->ikn", a, b)
+    return out
+
+
+def _mmt(a: F64, b: F64) -> F64:
+    """Planes ``a @ bᵀ``."""
+    out: F64 = np.einsum("ijn,kjn->ikn", a, b)
+    return out
+
+
+def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64, F64]:
+    """``H = Σ w J Jᵀ`` ``(6, 6, n)``, ``g = -Σ w J r`` ``(6, n)`` and the surface
+    residuals ``r`` ``(k, n)`` at ``(angles, t)``; the Gauss-Newton step is ``H⁻¹ g``."""
+    n = angles.shape[1]
+    rot = _rot_planes(angles)
+    # Point features: the moments (module docstring). Moment block c, cross block c·bᵀ.
+    c_mat = st.cp.copy()
+    cb = np.stack([_cross(st.s1, rot[j]) for j in range(3)], axis=1)  # [S1]× Rᵀ
+    b_mat = np.zeros((3, 3, n))
+    for i in range(3):
+        b_mat[i, i] = st.wp
+    m2r = _mm(st.m2, rot)
+    rt_t = np.stack([rot[0, i] * t[0] + rot[1, i] * t[1] + rot[2, i] * t[2] for i in range(3)])
+    gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
+    gc -= _cross(st.s1, rt_t)
+    gb = st.m1 - _matvec(rot, st.s1) - st.wp * t
+    r = np.zeros_like(st.w)
+    if st.any_surface:
+        d = st.mt - t[:, None, :]
+        q = np.stack([rot[0, i][None] * d[0] + rot[1, i][None] * d[1] + rot[2, i][None] * d[2]
+                      for i in range(3)])  # fmt: skip
+        r = np.sum((q - st.nt) * st.nn, axis=0)
+        c = np.stack(
+            [
+                q[1] * st.nn[2] - q[2] * st.nn[1],
+                q[2] * st.nn[0] - q[0] * st.nn[2],
+                q[0] * st.nn[1] - q[1] * st.nn[0],
+            ]
+        )
+        wc = st.ws * c
+        c_mat += np.einsum("ikn,jkn->ijn", wc, c)
+        cb += _mmt(np.einsum("ikn,jkn->ijn", wc, st.nn), rot)
+        b_mat += _mmt(_mm(rot, st.n2), rot)
+        gc += np.einsum("ikn,kn->in", wc, r)
+        gb += _matvec(rot, np.einsum("ikn,kn->in", st.ws * st.nn, r))
+    axes = _body_axes(angles, (True, True, True))
+    h = np.empty((6, 6, n))
+    cf = [_matvec(c_mat, f) for f in axes]
+    for a in range(3):
+        for b in range(a + 1):
+            h[a, b] = h[b, a] = np.sum(axes[a] * cf[b], axis=0)
+        for j in range(3):
+            h[a, 3 + j] = h[3 + j, a] = np.sum(axes[a] * cb[:, j], axis=0)
+    h[3:, 3:] = b_mat
+    g = np.concatenate([np.stack([np.sum(f * gc, axis=0) for f in axes]), gb])
+    return h, g, r
+
+
+def _hold(h: F64, held: Bool) -> F64:
+    """``h`` with the held parameters' rows and columns replaced by the identity's."""
+    keep = ~held
+    out: F64 = np.where(keep[:, None, :] & keep[None, :, :], h, 0.0)
+    for i in range(6):
+        out[i, i] = np.where(held[i], 1.0, out[i, i])
+    return out
+
+
+def _scale(st: _Stats) -> tuple[F64, F64]:
+    """``(n,)`` RMS radius and ``(3, n)`` weighted centroid of the contact points (points:
+    nominal, surfaces: measured)."""
+    w_surf = np.einsum("kn,ikn->in", st.ws, st.mt)
+    safe = np.where(st.wsum > 0.0, st.wsum, 1.0)
+    centre = (st.s1 + w_surf) / safe
+    sq = st.cp[0, 0] + st.cp[1, 1] + st.cp[2, 2]  # 2 Σ w |p|² over point features
+    sq = 0.5 * sq + np.einsum("kn,ikn,ikn->n", st.ws, st.mt, st.mt)
+    radius = np.sqrt(np.maximum(sq / safe - np.sum(centre * centre, axis=0), 0.0))
+    return np.asarray(radius), centre
+
+
+def _centred(h: F64, angles: F64, centre: F64, solved: Bool) -> F64:
+    """``h`` with the solved translations taken at ``centre`` (``t' = t + R c``): ``Tᵀ h T``
+    with ``dt = dt' - Σ_a R (f_a × c) dθ_a`` on the solved translation axes."""
+    rot = _rot_planes(angles)
+    axes = _body_axes(angles, (True, True, True))
+    tmat = np.zeros_like(h)
+    for i in range(6):
+        tmat[i, i] = 1.0
+    for a, f in enumerate(axes):
+        k = _matvec(rot, _cross(f, centre))
+        for j in range(3):
+            tmat[3 + j, a] = np.where(solved[3 + j], -k[j], 0.0)
+    out: F64 = np.einsum("ian,ijn,jbn->abn", tmat, h, tmat)
+    return out
+
+
+def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
+    """Per unit weight, with the angles in units of ``1/radius`` (arc length at the RMS
+    radius): 1 on the diagonal for a well spread cloud."""
+    inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
+    d = np.concatenate([np.broadcast_to(inv, (3, radius.size)), np.ones((3, radius.size))])
+    safe = np.where(st.wsum > 0.0, st.wsum, 1.0)
+    out: F64 = h * d[:, None, :] * d[None, :, :] / safe
+    return out
+
+
+def _eliminate(s: F64, j: int, take: Bool) -> None:
+    """One Schur-complement step on column ``j`` where ``take`` (in place)."""
+    piv = np.where(take, s[j, j], 1.0)
+    s -= np.where(take, s[:, j][:, None] * s[j, :][None, :] / piv, 0.0)
+
+
+def _identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
+    """``(6, n)`` the parameters the features determine, among ``candidates`` (module
+    docstring: translations first, pivoting, then ``C, A, B``)."""
+    s = hs.copy()
+    chosen = np.zeros_like(candidates)
+    for _ in range(3):
+        diag = np.stack(
+            [np.where(candidates[3 + i] & ~chosen[3 + i], s[3 + i, 3 + i], -np.inf)
+             for i in range(3)]
+        )  # fmt: skip
+        best = np.argmax(diag, axis=0)
+        take_any = np.max(diag, axis=0) > rank_tol
+        for i in range(3):
+            take = take_any & (best == i)
+            chosen[3 + i] |= take
+            _eliminate(s, 3 + i, take)
+    for j in _KEEP_ROTATIONS:
+        take = candidates[j] & (s[j, j] > rank_tol)
+        chosen[j] = take
+        _eliminate(s, j, take)
+    return chosen
+
+
+def _largest_eigenvalue(h: F64, keep: Bool) -> F64:
+    """Power iteration for the largest eigenvalue of ``h`` on the ``keep`` coordinates."""
+    v = np.where(keep, np.linspace(1.0, 0.5, 6)[:, None], 0.0)
+    lam = np.zeros(h.shape[2])
+    for _ in range(_POWER_STEPS):
+        hv = np.einsum("ijn,jn->in", h, v)
+        lam = np.sqrt(np.sum(hv * hv, axis=0))
+        v = hv / np.where(lam > 0.0, lam, 1.0)
+    hv = np.einsum("ijn,jn->in", h, v)
+    return np.asarray(np.sum(v * hv, axis=0))  # Rayleigh quotient
+
+
+def _names(flags: Bool) -> list[str]:
+    return [", ".join(p for p, f in zip(PARAMS, col, strict=True) if f) for col in flags.T]
+
+
+def lsq_surface(
+    nominal: npt.ArrayLike,
+    measured: npt.ArrayLike,
+    sigma_mm: npt.ArrayLike | None = None,
+    normal: npt.ArrayLike | None = None,
+    *,
+    mask: npt.ArrayLike | None = None,
+    lock: Iterable[str] = (),
+    dofs: npt.ArrayLike | None = None,
+    iterations: int = _ITERATIONS,
+    rank_tol: float = DEFAULT_RANK_TOL,
+    max_condition: float | None = DEFAULT_MAX_CONDITION,
+) -> PoseFit:
+    """Weighted least squares over point features and surface points (module docstring).
+
+    Args:
+        nominal: array-like, shape (n, k, 3): feature points, workpiece frame, mm (for a
+            surface point a point of the face).
+        measured: array-like, shape (n, k, 3): measured points in ``{O}``, mm.
+        sigma_mm: array-like, shape (n, k), optional: 1-σ per feature (along the normal
+            for a surface point), 0 = unknown.
+        normal: array-like, shape (n, k, 3), optional: unit normals in the workpiece
+            frame; NaN for a point feature. None: every feature is a point.
+        mask: bool array-like, shape (n, k), optional: features to use (default all).
+        lock: parameters held at 0 whatever the features determine.
+        dofs: bool array-like, shape (n, 6), optional: solve exactly these parameters;
+            a part whose features do not determine all of them is degenerate (what the
+            leave-one-out fits of :func:`robust_surface` use).
+        iterations: Gauss-Newton limit.
+        rank_tol: the identifiability threshold (module docstring).
+        max_condition: degenerate above this scaled condition number; None: no test.
+
+    Returns:
+        A :class:`PoseFit` with method ``surface``; ``solved`` says per part which
+        parameters were determined, the rest are exactly 0 with NaN sigmas. For a
+        surface point ``residual_mm`` is the signed distance of the measured point from
+        the fitted face (positive out of the material), ``fitted`` its foot on the face.
+    """
+    nom, meas, sig = _check_points(nominal, measured, sigma_mm)
+    n, k, _ = nom.shape
+    nn, surf = surface_mask(normal, (n, k))
+    used = _check_mask(mask, (n, k))
+    free = free_params(lock)
+    fixed: Bool | None = None
+    constrained = np.zeros(n, dtype=bool)
+    if dofs is not None:
+        fixed = np.asarray(dofs)
+        if fixed.shape != (n, 6) or fixed.dtype != np.bool_:
+            raise InputShapeError("dofs", f"bool array of shape {(n, 6)}", fixed.shape)
+        # A row of all False leaves that part to identification.
+        fixed = np.where(fixed.any(axis=1, keepdims=True), fixed, np.asarray(free)[None, :])
+        constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
+    return _in_chunks(
+        n,
+        lambda sl: _lsq_surface(
+            nom[sl],
+            meas[sl],
+            sig[sl],
+            nn[sl],
+            surf[sl],
+            used[sl],
+            free,
+            None if fixed is None else fixed[sl],
+            constrained[sl],
+            iterations,
+            rank_tol,
+            max_condition,
+        ),
+    )
+
+
+def _start(nom: F64, meas: F64, sig: F64, surf: Bool, used: Bool) -> tuple[F64, F64]:
+    """``(3, n)`` angles and translation: :func:`lsq6` on 3+ point features, else 0."""
+    n = nom.shape[0]
+    angles, t = np.zeros((3, n)), np.zeros((3, n))
+    points = used & ~surf
+    if np.any(points.sum(axis=1) >= 3):
+        s6 = lsq6(nom, meas, sig, mask=points, max_condition=None)
+        good = ~s6.degenerate
+        angles[:, good] = s6.angles[good].T
+        t[:, good] = s6.translation[good].T
+    return angles, t
+
+
+def _lsq_surface(
+    nom: F64,
+    meas: F64,
+    sig: F64,
+    nn: F64,
+    surf: Bool,
+    used: Bool,
+    free: tuple[bool, ...],
+    fixed: Bool | None,
+    constrained: Bool,
+    iterations: int,
+    rank_tol: float,
+    max_condition: float | None,
+) -> PoseFit:
+    n = nom.shape[0]
+    st = _stats(nom, meas, sig, nn, surf, used)
+    degenerate = np.zeros(n, dtype=bool)
+    reasons = _no_reasons(n)
+    _flag(degenerate, reasons, ~(st.wsum > 0.0), "no feature in the fit")
+
+    # ---- identifiability at the identity
+    zero = np.zeros((3, n))
+    h0, _, _ = _normal_equations(st, zero, zero)
+    radius, centre = _scale(st)
+    candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
+    if fixed is not None:
+        candidates &= fixed.T
+    solved = _identify(_scaled(h0, st, radius), candidates, rank_tol)
+    if fixed is not None:
+        lost = (candidates & ~solved) | (fixed.T & ~candidates)
+        bad = np.flatnonzero(lost.any(axis=0) & constrained & ~degenerate)
+        reasons[bad] = [f"{names} not determined by these features" for names in
+                        _names(lost[:, bad])]  # fmt: skip
+        degenerate[bad] = True
+    _flag(
+        degenerate,
+        reasons,
+        np.asarray(~solved.any(axis=0), dtype=bool),
+        "the features determine none of the free parameters "
+        f"({', '.join(p for p, f in zip(PARAMS, free, strict=True) if f)})",
+    )
+
+    # ---- Gauss-Newton on the solved parameters
+    held = ~solved | degenerate[None, :]
+    angles, t = _start(nom, meas, sig, surf, used)
+    angles = np.where(held[:3], 0.0, angles)
+    t = np.where(held[3:], 0.0, t)
+    singular = np.zeros(n, dtype=bool)
+    for _ in range(iterations):
+        h, g, _ = _normal_equations(st, angles, t)
+        low, singular = cholesky_planes(_hold(h, held))
+        step = np.where(held | singular[None, :], 0.0, cholesky_solve(low, g))
+        angles = angles + step[:3]
+        t = t + step[3:]
+        if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(np.concatenate([angles, t])))):
+            break
+    h, _, r_surf = _normal_equations(st, angles, t)
+    _flag(
+        degenerate,
+        reasons,
+        singular,
+        "pose not determined by the features: the normal matrix is singular",
+    )
+
+    # ---- uncertainty and conditioning of the solved block
+    low, sing_final = cholesky_planes(_hold(h, held))
+    cov = cholesky_inverse(low)
+    var = np.stack([cov[i, i] for i in range(6)])
+    sigma = np.where(held | sing_final[None, :], np.nan, np.sqrt(np.maximum(var, 0.0)))
+    sigma[:, ~st.known] = np.nan
+    hs = _scaled(_centred(h, np.nan_to_num(angles), centre, solved), st, radius)
+    hs_held = np.where(~held[:, None, :] & ~held[None, :, :], hs, 0.0)
+    low_s, _ = cholesky_planes(_hold(hs, held))
+    inv_s = np.where(~held[:, None, :] & ~held[None, :, :], cholesky_inverse(low_s), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.maximum(
+            _largest_eigenvalue(hs_held, ~held) * _largest_eigenvalue(inv_s, ~held), 1.0
+        )
+    condition = np.where(sing_final, np.inf, condition)
+    condition = np.where(degenerate, np.nan, condition)
+    if max_condition is not None:
+        ill = np.flatnonzero(~degenerate & (condition > max_condition))
+        reasons[ill] = [
+            f"ill-conditioned: condition number {c:.3g} of the normal matrix > {max_condition:g}"
+            for c in condition[ill]
+        ]
+        degenerate[ill] = True
+    return _assemble(st, used, sig, angles, t, r_surf, solved, free, degenerate, reasons,
+                     sigma, condition)  # fmt: skip
+
+
+def _assemble(
+    st: _Stats,
+    used: Bool,
+    sig: F64,
+    angles: F64,
+    t: F64,
+    r_surf: F64,
+    solved: Bool,
+    free: tuple[bool, ...],
+    degenerate: Bool,
+    reasons: Obj,
+    sigma: F64,
+    condition: F64,
+) -> PoseFit:
+    bad = degenerate
+    angles = np.where(bad, np.nan, np.where(solved[:3], angles, 0.0))
+    t = np.where(bad, np.nan, np.where(solved[3:], t, 0.0))
+    rot = _rot_planes(angles)
+    fitted = np.empty_like(st.nt)
+    for i in range(3):
+        fitted[i] = (rot[i, 0][None] * st.nt[0] + rot[i, 1][None] * st.nt[1]
+                     + rot[i, 2][None] * st.nt[2] + t[i][None])  # fmt: skip
+    residual = st.mt - fitted
+    # A surface point: the signed distance along the fitted normal R n, and the foot of
+    # the measured point on the fitted face.
+    rn = np.stack([rot[i, 0][None] * st.nn[0] + rot[i, 1][None] * st.nn[1]
+                   + rot[i, 2][None] * st.nn[2] for i in range(3)])  # fmt: skip
+    dist = np.sum(residual * rn, axis=0)
+    residual = np.where(st.surf[None], dist[None] * rn, residual)
+    fitted = st.mt - residual
+    size = np.sqrt(np.sum(residual * residual, axis=0))
+    residual_mm = np.where(st.surf, dist, size)
+    used_t = used.T
+    n_solved = solved.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r2 = size * size
+        fit_rms = np.sqrt(np.sum(np.where(used_t, r2, 0.0), axis=0) / used_t.sum(axis=0))
+        chi = np.sum(np.where(used_t, r2 / np.maximum(sig.T, _SIGMA_FLOOR_MM) ** 2, 0.0), 0)
+        dof = st.n_eq - n_solved
+        chi2 = np.where(st.known & (dof > 0), chi / np.maximum(dof, 1), np.nan)
+    fit_max = np.max(np.where(used_t, size, -np.inf), axis=0, initial=-np.inf)
+    none = bad | (used_t.sum(axis=0) == 0)
+    del r_surf  # the residuals are recomputed from the final pose above
+    return PoseFit(
+        method=Method.SURFACE,
+        rotation=rot.transpose(2, 0, 1),
+        translation=t.T,
+        angles=angles.T,
+        quat_wxyz=_quat_planes(angles).T,
+        sigma=np.where(bad[:, None], np.nan, sigma.T),
+        degenerate=bad.copy(),
+        reason=tuple(np.where(bad, reasons, "").tolist()),
+        fitted=fitted.transpose(2, 1, 0),
+        residual=residual.transpose(2, 1, 0),
+        residual_mm=residual_mm.T,
+        fit_rms_mm=np.where(none, np.nan, fit_rms),
+        fit_max_mm=np.where(none, np.nan, fit_max),
+        outlier=~used,
+        condition=condition,
+        chi2_reduced=np.where(none, np.nan, chi2),
+        locked=_locked(free),
+        solved=np.ascontiguousarray((solved & ~bad[None, :]).T),
+        notes=("",) * bad.size,
+    )
+
+
+def robust_surface(
+    nominal: npt.ArrayLike,
+    measured: npt.ArrayLike,
+    sigma_mm: npt.ArrayLike | None = None,
+    normal: npt.ArrayLike | None = None,
+    *,
+    lock: Iterable[str] = (),
+    k_sigma: float = 5.0,
+    floor_mm: float = 0.01,
+    rank_tol: float = DEFAULT_RANK_TOL,
+    max_condition: float | None = DEFAULT_MAX_CONDITION,
+) -> PoseFit:
+    """:func:`lsq_surface` with leave-one-out outlier rejection, where there is redundancy.
+
+    As :func:`~correct.solvers.robust` (the candidate is the feature whose removal leaves
+    the smallest ``Σ (r_i / thr_i)²`` over the others, rejected when its own left-out
+    residual exceeds ``thr = k_sigma · max(σ, floor_mm)``; one per pass), with two
+    conditions a point cloud always meets: the fit without the feature must determine
+    the same parameters as the full fit, and keep at least one redundant equation —
+    otherwise the left-out residual is no prediction (a feature that alone measures a
+    direction, or one of ``n`` equations for ``n`` parameters, can neither be tested nor
+    blamed). A part none of whose features can be tested gets a note saying so instead
+    of a verdict.
+    """
+    nom, meas, sig = _check_points(nominal, measured, sigma_mm)
+    n, k, _ = nom.shape
+    nn, surf = surface_mask(normal, (n, k))
+    lock = tuple(lock)
+
+    def fit(nom_: F64, meas_: F64, sig_: F64, normal_: F64, mask_: Bool | None,
+            dofs_: Bool | None) -> PoseFit:  # fmt: skip
+        return lsq_surface(nom_, meas_, sig_, normal_, mask=mask_, lock=lock, dofs=dofs_,
+                           rank_tol=rank_tol, max_condition=max_condition)  # fmt: skip
+
+    normals = nn_or_nan(nn, surf)
+    full = fit(nom, meas, sig, normals, None, None)
+    dofs = full.solved
+    n_dof = dofs.sum(axis=1)
+    n_eq = np.where(surf, 1, 3)
+    threshold = k_sigma * np.maximum(sig, floor_mm)
+    used = np.ones((n, k), dtype=bool)
+    active = ~full.degenerate
+    untestable = np.zeros(n, dtype=bool)
+    leave_out = ~np.eye(k, dtype=bool)
+    for first in [True] + [False] * (k - 1):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        na = idx.size
+        masks = (used[idx][:, None, :] & leave_out[None, :, :]).reshape(na * k, k)
+        loo = fit(
+            np.repeat(nom[idx], k, axis=0),
+            np.repeat(meas[idx], k, axis=0),
+            np.repeat(sig[idx], k, axis=0),
+            np.repeat(normals[idx], k, axis=0),
+            masks,
+            np.repeat(dofs[idx], k, axis=0),
+        )
+        m3 = masks.reshape(na, k, k)
+        ratio = np.abs(loo.residual_mm.reshape(na, k, k)) / threshold[idx][:, None, :]
+        cost = np.sum(np.where(m3, ratio**2, 0.0), axis=2)
+        spare = np.sum(np.where(m3, n_eq[idx][:, None, :], 0), axis=2) - n_dof[idx][:, None]
+        testable = used[idx] & ~loo.degenerate.reshape(na, k) & (spare >= 1)
+        cost = np.where(testable & np.isfinite(cost), cost, np.inf)
+        if first:
+            untestable[idx] = ~np.isfinite(cost).any(axis=1)
+        worst = np.argmin(cost, axis=1)
+        rows = np.arange(na)
+        reject = np.isfinite(cost[rows, worst]) & (ratio[rows, worst, worst] > 1.0)
+        used[idx[reject], worst[reject]] = False
+        active[idx[~reject]] = False
+    final = fit(nom, meas, sig, normals, used, dofs)
+    eq_used = np.sum(np.where(used, n_eq, 0), axis=1)
+    notes = [
+        f"no outlier test: {e} equation(s) for {d} solved parameter(s), no feature can be "
+        "left out and predicted by the others"
+        if u and not final.degenerate[i]
+        else ""
+        for i, (u, e, d) in enumerate(zip(untestable, eq_used, n_dof, strict=True))
+    ]
+    return dataclasses.replace(final, notes=tuple(notes))
+
+
+def nn_or_nan(nn: F64, surf: Bool) -> F64:
+    """Normals with NaN rows for the point features (the form :func:`lsq_surface` takes)."""
+    out: F64 = np.where(surf[..., None], nn, np.nan)
+    return out
