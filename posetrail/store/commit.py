@@ -28,12 +28,14 @@ import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import IO, TYPE_CHECKING, Any, Final
 
 import pyarrow as pa
-import pyarrow.dataset as ds
 import pyarrow.fs as pafs
 import pyarrow.parquet as pq
+
+if TYPE_CHECKING:
+    import pyarrow.dataset as ds
 
 from .layout import (
     COMMITS,
@@ -363,6 +365,8 @@ class Store:
         """One dataset as a pyarrow dataset of committed files (hive partition columns).
 
         Settle interrupted commits first (``settle``); never call it holding the lock."""
+        import pyarrow.dataset as ds  # pulls in pandas: only for reading back
+
         base = self.path(dataset)
         files = self.dataset_files(dataset)
         if files is None:
