@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -207,7 +206,9 @@ def test_open_spawns_a_detached_loopback_viewer(
 
 
 @pytest.mark.slow
-def test_trace_in_a_store_of_100k_parts_is_under_a_second(tmp_path: Path) -> None:
+def test_trace_in_a_store_of_100k_parts_finds_the_one_run(tmp_path: Path) -> None:
+    """The part among 100k in five logs, with its own rows only (its speed against a full
+    scan is bench/trace.py's to measure, not a test's)."""
     per_log, logs = 20_000, 5
     write_store(
         tmp_path,
@@ -216,12 +217,8 @@ def test_trace_in_a_store_of_100k_parts_is_under_a_second(tmp_path: Path) -> Non
             for i in range(logs)
         ],
     )
-    target = "L3-0012345"
-    trace_part(tmp_path, "L0-0000001", tmp_path / "warm.rrd")  # rerun's first-stream cost
-    t0 = time.perf_counter()
-    result = trace_part(tmp_path, target, tmp_path / "t.rrd")
-    seconds = time.perf_counter() - t0
+    result = trace_part(tmp_path, "L3-0012345", tmp_path / "t.rrd")
     assert result.runs.runs == 1
+    assert set(result.runs.features.column("part_id").to_pylist()) == {"L3-0012345"}
     assert result.runs.features.num_rows == 3
     assert result.runs.path.num_rows == 2
-    assert seconds < 1.0, result.seconds
