@@ -28,6 +28,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench._machine import RESULTS, machine, record
 from correct.geometry import matrix_from_angles
 from correct.solvers import PoseFit, lsq5, lsq6, two_point
+from correct.solvers.surface import dofs_text, lsq_surface
+from posetrail.sim.touch import (
+    EXPECTED_DOFS,
+    PATTERNS,
+    pattern_features,
+    touch_contacts,
+    touch_offsets,
+)
 
 SECTION = "Correction accuracy and solver speed (bench/accuracy.py, bench/solve.py)"
 A_DEG, C_DEG = 2.45, 3.77
@@ -141,6 +149,65 @@ def run(trials: int, seed: int, height: float, label: str) -> tuple[list[str], b
     return lines, all_ok
 
 
+TOUCH_SIGMAS_UM = (1.0, 5.0, 20.0)
+TOUCH_HEADER = (
+    "| pattern | probe σ | dofs | max \\|Δangle\\| ° | max \\|Δt\\| mm | p95 \\|Δt\\| mm "
+    "| 1-σ coverage | Cramér–Rao ratio | degenerate | ok |\n"
+    "|---|---|---|---|---|---|---|---|---|---|"
+)
+TOUCH_PLATE = (400.0, 300.0, 20.0)
+
+
+def run_touch(trials: int, seed: int) -> tuple[list[str], bool]:
+    """The touch patterns (posetrail.sim.touch) through lsq_surface: dofs, accuracy,
+    1-σ coverage and the Monte Carlo variance over (Jᵀ W J)⁻¹ (the Cramér–Rao ratio),
+    each trial a new offset in the pattern's parameters (±1.5°, ±2 mm)."""
+    rng = np.random.default_rng(seed)
+    lines: list[str] = []
+    ok = True
+    for pattern in PATTERNS:
+        feats = pattern_features(pattern, *TOUCH_PLATE)
+        nom = np.array([p for _, p, _ in feats])
+        nrm = np.array([n for _, _, n in feats])
+        for sigma_um in TOUCH_SIGMAS_UM:
+            sigma = sigma_um * 1e-3
+            truth = touch_offsets(pattern, trials, rng)
+            rot = matrix_from_angles(truth[:, 0], truth[:, 1], truth[:, 2])
+            meas = touch_contacts(nom, nrm, rot, truth[:, 3:], sigma, rng)
+            shape = meas.shape
+            fit = lsq_surface(np.broadcast_to(nom, shape), meas, np.full(shape[:2], sigma),
+                              np.broadcast_to(nrm, shape))  # fmt: skip
+            dofs = set(dofs_text(fit.solved))
+            solved = fit.solved[0]
+            err = np.column_stack([fit.angles, fit.translation]) - truth
+            e = err[:, solved]
+            sig = fit.sigma[:, solved]
+            coverage = np.mean(np.abs(e) <= sig, axis=0)
+            # Variance of the error over the mean predicted variance (the offsets differ
+            # per trial, the information barely: within a per cent).
+            crb = np.var(e, axis=0, ddof=1) / np.mean(sig**2, axis=0)
+            names = EXPECTED_DOFS[pattern].split(",")
+            ang = [i for i, n in enumerate(names) if n in ("A", "C", "B")]
+            lin = [i for i, n in enumerate(names) if n not in ("A", "C", "B")]
+            max_deg = float(np.rad2deg(np.abs(e[:, ang]).max())) if ang else 0.0
+            max_mm = float(np.abs(e[:, lin]).max())
+            p95_mm = float(np.percentile(np.abs(e[:, lin]), 95))
+            row_ok = dofs == {EXPECTED_DOFS[pattern]} and not fit.degenerate.any()
+            row_ok &= bool(np.all(np.abs(coverage - 0.683) <= 0.03))
+            row_ok &= bool(np.all(np.abs(crb - 1.0) <= 0.05))
+            if sigma_um == 1.0:
+                row_ok &= max_deg < 0.01 and max_mm < 0.01
+            ok &= row_ok
+            lines.append(
+                f"| {pattern} | {sigma_um:g} µm | {', '.join(sorted(d or '–' for d in dofs))} | "
+                f"{max_deg:.2e} | {max_mm:.2e} | {p95_mm:.2e} | "
+                f"{100 * coverage.min():.1f}–{100 * coverage.max():.1f} % | "
+                f"{crb.min():.3f}–{crb.max():.3f} | {int(fit.degenerate.sum())} | "
+                f"{'yes' if row_ok else 'NO'} |"
+            )
+    return lines, ok
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=2000)
@@ -159,7 +226,8 @@ def main() -> int:
     flat, ok_flat = run(args.trials, args.seed, 50.0, "flat (z 0–50)")
     tall, ok_tall = run(args.trials, args.seed + 1, 250.0, "tall (z 0–250)")
     table = "\n".join(header + flat + tall)
-    ok = ok_flat and ok_tall
+    touch, ok_touch = run_touch(args.trials * 10, args.seed + 2)
+    ok = ok_flat and ok_tall and ok_touch
     elapsed = time.perf_counter() - t0
     verdict = (
         "lsq5 (the paper's model by least squares over all six equations of the same two "
@@ -172,7 +240,7 @@ def main() -> int:
         if ok
         else "**lsq5 is NOT at least as accurate as two_point on every row.**"
     )
-    body = f"""### Accuracy (bench/accuracy.py)
+    body = rf"""### Accuracy (bench/accuracy.py)
 
 Machine: {machine()}. {args.trials} trials per probe σ, seed {args.seed}, {elapsed:.1f} s.
 
@@ -188,7 +256,22 @@ closed form; the least-squares methods' are (Jᵀ W J)⁻¹.
 
 {verdict} The paper's Table 1 differences are 10²–10⁴ times larger than what its stated
 0.1 µm CMM noise gives any of these methods; they are consistent with rounded inputs or
-outputs rather than with probe noise (an inference: the paper does not give its data)."""
+outputs rather than with probe noise (an inference: the paper does not give its data).
+
+#### Touch patterns (lsq_surface)
+
+{args.trials * 10} trials per row, seed {args.seed + 2}: the patterns of
+`posetrail.sim.touch` on a 400 × 300 × 20 mm plate, each trial a new offset in the
+pattern's parameters only (±1.5°, ±2 mm; the fixture holds the rest), the contact of a
+search against the face normal on the displaced face, noise σ along the search.
+Coverage: share of trials with |error| ≤ the reported 1-σ, range over the solved
+parameters (ideal 68.3 %, bound 68 ± 3 %). Cramér–Rao: Monte Carlo variance of each
+solved parameter over the mean (Jᵀ W J)⁻¹ diagonal, range (bound 1 ± 0.05). "ok":
+exactly the expected dofs, no degenerate part, both bounds met, and at 1 µm every
+error within 0.01° / 0.01 mm.
+
+{TOUCH_HEADER}
+{chr(10).join(touch)}"""
     print(body)
     if not args.no_write:
         record_part("accuracy", body)

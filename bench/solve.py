@@ -29,8 +29,43 @@ from bench.accuracy import record_part
 from correct import path_deviation
 from correct.geometry import matrix_from_angles
 from correct.solvers import lsq5, lsq6, lsq6_robust, lsq_constrained, two_point
+from correct.solvers.surface import lsq_surface, robust_surface
+from posetrail.sim.touch import pattern_features, touch_contacts, touch_offsets
 
-TARGETS = {"lsq6": 500_000.0, "two_point": 1_000_000.0, "path": 5_000_000.0, "ratio": 50.0}
+TARGETS = {
+    "lsq6": 500_000.0,
+    "two_point": 1_000_000.0,
+    "path": 5_000_000.0,
+    "ratio": 50.0,
+    "surface": 300_000.0,
+}
+
+
+def _touch(
+    rng: np.random.Generator, n: int, pattern: str, points: int = 0
+) -> tuple[np.ndarray, ...]:
+    """A touch-pattern shift (posetrail.sim.touch), 5 µm along each search; ``points``
+    point features of the top face first (mixed parts)."""
+    feats = pattern_features(pattern, 400.0, 300.0, 20.0)
+    nom = np.array([p for _, p, _ in feats])
+    nrm = np.array([v for _, _, v in feats])
+    truth = touch_offsets(pattern, n, rng)
+    rot = matrix_from_angles(truth[:, 0], truth[:, 1], truth[:, 2])
+    meas = touch_contacts(nom, nrm, rot, truth[:, 3:], 0.005, rng)
+    if points:
+        pts = rng.uniform([20, 20, 20], [380, 280, 20], size=(points, 3))
+        p_o = np.einsum("nij,kj->nki", rot, pts) + truth[:, None, 3:]
+        p_o += rng.normal(size=p_o.shape) * 0.005
+        nom = np.concatenate([pts, nom])
+        nrm = np.concatenate([np.full((points, 3), np.nan), nrm])
+        meas = np.concatenate([p_o, meas], axis=1)
+    shape = meas.shape
+    return (
+        np.broadcast_to(nom, shape).copy(),
+        meas,
+        np.full(shape[:2], 0.005),
+        np.broadcast_to(nrm, shape).copy(),
+    )
 
 
 def _shift(rng: np.random.Generator, n: int, k: int) -> tuple[np.ndarray, ...]:
@@ -97,6 +132,11 @@ def main() -> int:
     tenth = tuple(x[: n // 10] for x in five)
     six = _shift(rng, n // 10, 6)
     six[1][np.arange(n // 10), rng.integers(0, 6, n // 10)] += [0.0, 0.0, 1.0]  # outliers
+    t321 = _touch(rng, n, "3-2-1")
+    t211 = _touch(rng, n, "2+1+1")
+    t1d = _touch(rng, n, "1d")
+    mixed = _touch(rng, n // 10, "3-2-1", points=3)
+    t321_tenth = tuple(x[: n // 10] for x in t321)
 
     cases: list[tuple[str, str, int, Callable[[], object]]] = [
         ("two_point", "2", n, lambda: two_point(*two)),
@@ -107,6 +147,16 @@ def main() -> int:
         ("translation", "5", n, lambda: lsq_constrained(*five, lock=("A", "C", "B"))),
         ("lsq6 + lock pz", "5", n // 10, lambda: lsq_constrained(*tenth, lock=("pz",))),
         ("lsq6_robust (1 outlier)", "6", n // 10, lambda: lsq6_robust(*six)),
+        ("surface 3-2-1", "6 s", n, lambda: lsq_surface(*t321)),
+        ("surface 2+1+1", "4 s", n, lambda: lsq_surface(*t211)),
+        ("surface 1d", "1 s", n, lambda: lsq_surface(*t1d)),
+        ("surface mixed 3 points + 3-2-1", "3 p + 6 s", n // 10, lambda: lsq_surface(*mixed)),
+        (
+            "robust_surface 3-2-1 (no redundancy)",
+            "6 s",
+            n // 10,
+            lambda: robust_surface(*t321_tenth),
+        ),
     ]
     rates: dict[str, float] = {}
     rows = []
@@ -135,6 +185,7 @@ def main() -> int:
         ("lsq6 / per-part SciPy loop", ratio, TARGETS["ratio"]),
         ("two_point parts/s", rates["two_point"], TARGETS["two_point"]),
         ("path deviation TCP samples/s", path_rate, TARGETS["path"]),
+        ("surface 3-2-1 parts/s", rates["surface 3-2-1"], TARGETS["surface"]),
     ]
     target_rows = [
         f"| {label} | {value:,.0f} | ≥ {target:,.0f} | {'met' if value >= target else 'MISSED'} |"
@@ -183,7 +234,17 @@ the distance to that segment is then recomputed directly. About ten passes over 
 sample × segment grid remain, memory-bandwidth bound (the matmul's output writes are
 the largest share); pruning by the TCP's monotone progress would not help this
 benchmark, whose samples fall on random segments.
-Timings vary by ±30 % between runs on this shared 2-core machine."""
+Timings vary by ±30 % between runs on this shared 2-core machine.
+
+The mixed point / surface solver (`correct.solvers.surface.lsq_surface`; "s" surface
+points, "p" point features): per 8,192-part chunk the statistics of the features, the
+normal equations at the identity (which also decide the solved parameters), two to
+three Gauss-Newton steps, each one evaluation of the 6×6 normal equations in the body
+frame (closed-form moments for point features, one fused sum per entry for surface
+points) and an unrolled batched Cholesky; then the covariance and the condition number
+(power iteration on the centred, scaled block and its inverse). Each evaluation of the
+normal equations costs about as much as a whole lsq6 solve; the rest is the condition
+estimate, the identification and the residuals."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

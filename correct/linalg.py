@@ -299,16 +299,21 @@ def cholesky_planes(h: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
     low = np.zeros_like(h)
     scale = np.max(np.stack([h[i, i] for i in range(p)]), axis=0) if p else np.ones(n)
     singular = ~(scale > 0.0)
+    inv = np.empty((p, n))
     for j in range(p):
-        d = h[j, j] - sum((low[j, k] * low[j, k] for k in range(j)), np.zeros(n))
+        d = h[j, j].copy()
+        for k in range(j):
+            d -= low[j, k] * low[j, k]
         bad = ~(d > rtol * scale)
         singular |= bad
         ljj = np.sqrt(np.where(bad, 1.0, d))
         low[j, j] = ljj
-        inv = 1.0 / ljj
+        inv[j] = 1.0 / ljj
         for i in range(j + 1, p):
-            acc = h[i, j] - sum((low[i, k] * low[j, k] for k in range(j)), np.zeros(n))
-            low[i, j] = acc * inv
+            acc = h[i, j].copy()
+            for k in range(j):
+                acc -= low[i, k] * low[j, k]
+            low[i, j] = acc * inv[j]
     return low, singular
 
 
@@ -317,28 +322,36 @@ def cholesky_solve(low: F64, b: F64) -> F64:
     p = low.shape[0]
     y = np.empty_like(b)
     for i in range(p):
-        y[i] = (b[i] - sum((low[i, k] * y[k] for k in range(i)), np.zeros_like(b[i]))) / low[i, i]
+        acc = b[i].copy()
+        for k in range(i):
+            acc -= low[i, k] * y[k]
+        y[i] = acc / low[i, i]
     x = np.empty_like(b)
     for i in reversed(range(p)):
-        acc = y[i] - sum((low[k, i] * x[k] for k in range(i + 1, p)), np.zeros_like(b[i]))
+        acc = y[i].copy()
+        for k in range(i + 1, p):
+            acc -= low[k, i] * x[k]
         x[i] = acc / low[i, i]
     return x
 
 
 def cholesky_inverse(low: F64) -> F64:
     """``(L Lᵀ)⁻¹`` as planes ``(p, p, n)`` from the factor ``L``."""
-    p, _, n = low.shape
+    p = low.shape[0]
     inv_l = np.zeros_like(low)  # L⁻¹, lower triangular
     for j in range(p):
         inv_l[j, j] = 1.0 / low[j, j]
         for i in range(j + 1, p):
-            acc = sum((low[i, k] * inv_l[k, j] for k in range(j, i)), np.zeros(n))
+            acc = low[i, j] * inv_l[j, j]
+            for k in range(j + 1, i):
+                acc += low[i, k] * inv_l[k, j]
             inv_l[i, j] = -acc / low[i, i]
     out = np.empty_like(low)
     for i in range(p):
         for j in range(i + 1):
-            # (L⁻ᵀ L⁻¹)_ij = Σ_k≥max(i,j) L⁻¹_ki L⁻¹_kj
-            out[i, j] = out[j, i] = sum(
-                (inv_l[k, i] * inv_l[k, j] for k in range(i, p)), np.zeros(n)
-            )
+            # (L⁻ᵀ L⁻¹)_ij = Σ_k≥i L⁻¹_ki L⁻¹_kj  (j <= i)
+            acc = inv_l[i, i] * inv_l[i, j]
+            for k in range(i + 1, p):
+                acc += inv_l[k, i] * inv_l[k, j]
+            out[i, j] = out[j, i] = acc
     return out

@@ -66,6 +66,7 @@ from correct.solvers.fit import (
     _flag,
     _in_chunks,
     _locked,
+    _matmul,
     _matvec,
     _no_reasons,
     _quat_planes,
@@ -83,8 +84,10 @@ DEFAULT_RANK_TOL = 1e-6
 # Rotations in the order they are kept (the contract holds B first, then A, then C).
 _KEEP_ROTATIONS = (1, 0, 2)
 _ITERATIONS = 30
-_STEP_ATOL = 1e-13  # rad and mm: Gauss-Newton has converged below this
-_POWER_STEPS = 14
+# A relative step (rad, mm) below which Gauss-Newton stops: the next one, of the order of
+# this one squared (or this one times the residuals' tiny curvature), is below 1e-11.
+_STEP_ATOL = 1e-6
+_POWER_STEPS = 4
 _NORMAL_MIN = 1e-9
 
 
@@ -124,6 +127,7 @@ class _Stats:
     nn: F64  # (3, k, n) unit normals, 0 for point features
     surf: Bool  # (k, n)
     any_surface: bool
+    any_point: bool
     wsum: F64  # (n,)
     wp: F64  # (n,) Σ w of the point features
     s1: F64  # (3, n) Σ w p over point features
@@ -143,8 +147,19 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
     nnt = np.ascontiguousarray(nn.transpose(2, 1, 0))
     wpt = np.where(surf_t, 0.0, w)
     ws = np.where(surf_t, w, 0.0)
-    s1 = np.einsum("kn,ikn->in", wpt, nt)
-    s2 = np.einsum("kn,ikn,jkn->ijn", wpt, nt, nt)
+    n = w.shape[1]
+    s1, m1 = np.empty((3, n)), np.empty((3, n))
+    s2, m2, n2 = np.empty((3, 3, n)), np.empty((3, 3, n)), np.empty((3, 3, n))
+    wpn = wpt * nt
+    wsn = ws * nnt
+    for i in range(3):
+        s1[i] = wpn[i].sum(axis=0)
+        m1[i] = _dot(wpt, mt[i])
+        for j in range(3):
+            m2[i, j] = _dot(wpn[i], mt[j])
+            if j <= i:
+                s2[i, j] = s2[j, i] = _dot(wpn[i], nt[j])
+                n2[i, j] = n2[j, i] = _dot(wsn[i], nnt[j])
     cp = -s2
     tr = s2[0, 0] + s2[1, 1] + s2[2, 2]
     for i in range(3):
@@ -157,83 +172,104 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
         nn=nnt,
         surf=surf_t,
         any_surface=bool(np.any(surf_t & (w > 0.0))),
+        any_point=bool(np.any(~surf_t & (w > 0.0))),
         wsum=w.sum(axis=0),
         wp=wpt.sum(axis=0),
         s1=s1,
         cp=cp,
-        m1=np.einsum("kn,ikn->in", wpt, mt),
-        m2=np.einsum("kn,ikn,jkn->ijn", wpt, nt, mt),
-        n2=np.einsum("kn,ikn,jkn->ijn", ws, nnt, nnt),
+        m1=m1,
+        m2=m2,
+        n2=n2,
         known=_sigma_known(sig, used),
         n_eq=np.asarray(np.sum(np.where(used, np.where(surf, 1.0, 3.0), 0.0), axis=1)),
     )
 
 
-def _mm(a: F64, b: F64) -> F64:
-    """Planes matrix product ``a @ b``."""
-    out: F64 = np.einsum("ijn,jkn->ikn", a, b)
-    return out
+def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64]:
+    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``;
+    the Gauss-Newton step is ``H⁻¹ g``.
 
-
-def _mmt(a: F64, b: F64) -> F64:
-    """Planes ``a @ bᵀ``."""
-    out: F64 = np.einsum("ijn,kjn->ikn", a, b)
-    return out
-
-
-def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64, F64]:
-    """``H = Σ w J Jᵀ`` ``(6, 6, n)``, ``g = -Σ w J r`` ``(6, n)`` and the surface
-    residuals ``r`` ``(k, n)`` at ``(angles, t)``; the Gauss-Newton step is ``H⁻¹ g``."""
+    In the body frame first (moment ``c = q × u`` and direction ``u`` of every equation,
+    ``u`` fixed in ``{M}``), then to the parameters: ``ω = F dθ`` with the body axes
+    ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``).
+    """
     n = angles.shape[1]
     rot = _rot_planes(angles)
-    # Point features: the moments (module docstring). Moment block c, cross block c·bᵀ.
-    c_mat = st.cp.copy()
-    cb = np.stack([_cross(st.s1, rot[j]) for j in range(3)], axis=1)  # [S1]× Rᵀ
-    b_mat = np.zeros((3, 3, n))
-    for i in range(3):
-        b_mat[i, i] = st.wp
-    m2r = _mm(st.m2, rot)
-    rt_t = np.stack([rot[0, i] * t[0] + rot[1, i] * t[1] + rot[2, i] * t[2] for i in range(3)])
-    gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
-    gc -= _cross(st.s1, rt_t)
-    gb = st.m1 - _matvec(rot, st.s1) - st.wp * t
-    r = np.zeros_like(st.w)
+    # Body-frame blocks: C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ; gradients gc, gu.
+    c_mat = st.cp.copy()  # points: Σ w (|p|² I - p pᵀ) (at the nominal: J's lever is p)
+    d_mat = np.zeros((3, 3, n))
+    e_mat = np.zeros((3, 3, n))
+    gc, gu = np.zeros((3, n)), np.zeros((3, n))
+    if st.any_point:
+        s1 = st.s1  # points: D = [Σ w p]×
+        d_mat[0, 1], d_mat[0, 2], d_mat[1, 2] = -s1[2], s1[1], -s1[0]
+        d_mat[1, 0], d_mat[2, 0], d_mat[2, 1] = s1[2], -s1[1], s1[0]
+        for i in range(3):
+            e_mat[i, i] = st.wp
+        # Points: gc = Σ w p × q, gu = Σ w (q - p) with q = Rᵀ (m - t).
+        m2r = _matmul(st.m2, rot)
+        rt_t = np.stack([rot[0, i] * t[0] + rot[1, i] * t[1] + rot[2, i] * t[2]
+                         for i in range(3)])  # fmt: skip
+        gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
+        gc -= _cross(st.s1, rt_t)
+        rt_m1 = np.stack([rot[0, i] * st.m1[0] + rot[1, i] * st.m1[1] + rot[2, i] * st.m1[2]
+                          for i in range(3)])  # fmt: skip
+        gu = rt_m1 - st.wp * rt_t - st.s1
     if st.any_surface:
-        d = st.mt - t[:, None, :]
-        q = np.stack([rot[0, i][None] * d[0] + rot[1, i][None] * d[1] + rot[2, i][None] * d[2]
-                      for i in range(3)])  # fmt: skip
-        r = np.sum((q - st.nt) * st.nn, axis=0)
-        c = np.stack(
-            [
-                q[1] * st.nn[2] - q[2] * st.nn[1],
-                q[2] * st.nn[0] - q[0] * st.nn[2],
-                q[0] * st.nn[1] - q[1] * st.nn[0],
-            ]
-        )
-        wc = st.ws * c
-        c_mat += np.einsum("ikn,jkn->ijn", wc, c)
-        cb += _mmt(np.einsum("ikn,jkn->ijn", wc, st.nn), rot)
-        b_mat += _mmt(_mm(rot, st.n2), rot)
-        gc += np.einsum("ikn,kn->in", wc, r)
-        gb += _matvec(rot, np.einsum("ikn,kn->in", st.ws * st.nn, r))
+        d = [st.mt[i] - t[i] for i in range(3)]
+        q = [rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2] for i in range(3)]
+        nx, ny, nz = st.nn
+        r = (q[0] - st.nt[0]) * nx + (q[1] - st.nt[1]) * ny + (q[2] - st.nt[2]) * nz
+        c = (q[1] * nz - q[2] * ny, q[2] * nx - q[0] * nz, q[0] * ny - q[1] * nx)
+        wc = [st.ws * ci for ci in c]
+        wr = st.ws * r
+        for i in range(3):
+            for j in range(i + 1):
+                v = _dot(wc[i], c[j])
+                c_mat[i, j] += v
+                if i != j:
+                    c_mat[j, i] += v
+            for j in range(3):
+                d_mat[i, j] += _dot(wc[i], st.nn[j])
+            gc[i] += _dot(wc[i], r)
+            gu[i] += _dot(wr, st.nn[i])
+        e_mat += st.n2
+    # To the parameters: H_θθ = Fᵀ C F, H_θt = Fᵀ D Rᵀ, H_tt = R E Rᵀ; g_θ = Fᵀ gc, g_t = R gu.
     axes = _body_axes(angles, (True, True, True))
     h = np.empty((6, 6, n))
     cf = [_matvec(c_mat, f) for f in axes]
+    dr = _matmul(d_mat, _transpose(rot))
     for a in range(3):
+        fa = axes[a]
         for b in range(a + 1):
-            h[a, b] = h[b, a] = np.sum(axes[a] * cf[b], axis=0)
+            h[a, b] = h[b, a] = fa[0] * cf[b][0] + fa[1] * cf[b][1] + fa[2] * cf[b][2]
         for j in range(3):
-            h[a, 3 + j] = h[3 + j, a] = np.sum(axes[a] * cb[:, j], axis=0)
-    h[3:, 3:] = b_mat
-    g = np.concatenate([np.stack([np.sum(f * gc, axis=0) for f in axes]), gb])
-    return h, g, r
+            h[a, 3 + j] = h[3 + j, a] = fa[0] * dr[0, j] + fa[1] * dr[1, j] + fa[2] * dr[2, j]
+    h[3:, 3:] = _matmul(_matmul(rot, e_mat), _transpose(rot))
+    g = np.empty((6, n))
+    for a in range(3):
+        g[a] = axes[a][0] * gc[0] + axes[a][1] * gc[1] + axes[a][2] * gc[2]
+    g[3:] = _matvec(rot, gu)
+    return h, g
+
+
+def _dot(a: F64, b: F64) -> F64:
+    """``Σ_k a[k] b[k]`` of ``(k, n)`` arrays (einsum fuses it: 3× a multiply-and-sum)."""
+    out: F64 = np.einsum("kn,kn->n", a, b)
+    return out
+
+
+def _transpose(m: F64) -> F64:
+    out: F64 = np.ascontiguousarray(m.transpose(1, 0, 2))
+    return out
 
 
 def _hold(h: F64, held: Bool) -> F64:
     """``h`` with the held parameters' rows and columns replaced by the identity's."""
-    keep = ~held
-    out: F64 = np.where(keep[:, None, :] & keep[None, :, :], h, 0.0)
-    for i in range(6):
+    out = h.copy()
+    for i in np.flatnonzero(held.any(axis=1)).tolist():
+        out[i] = np.where(held[i], 0.0, out[i])
+        out[:, i] = np.where(held[i], 0.0, out[:, i])
         out[i, i] = np.where(held[i], 1.0, out[i, i])
     return out
 
@@ -250,20 +286,65 @@ def _scale(st: _Stats) -> tuple[F64, F64]:
     return np.asarray(radius), centre
 
 
-def _centred(h: F64, angles: F64, centre: F64, solved: Bool) -> F64:
-    """``h`` with the solved translations taken at ``centre`` (``t' = t + R c``): ``Tᵀ h T``
-    with ``dt = dt' - Σ_a R (f_a × c) dθ_a`` on the solved translation axes."""
+def _centring(angles: F64, centre: F64, solved: Bool) -> list[list[F64]]:
+    """``k[j][a]``: with the solved translations taken at ``centre`` (``t' = t + R c``),
+    ``dt_j = dt'_j - Σ_a k[j][a] dθ_a``, ``k[j][a] = (R (f_a × c))_j`` (0 where ``t_j`` or
+    ``θ_a`` is held)."""
     rot = _rot_planes(angles)
     axes = _body_axes(angles, (True, True, True))
-    tmat = np.zeros_like(h)
-    for i in range(6):
-        tmat[i, i] = 1.0
-    for a, f in enumerate(axes):
-        k = _matvec(rot, _cross(f, centre))
+    k = [_matvec(rot, _cross(f, centre)) for f in axes]
+    return [[np.where(solved[3 + j] & solved[a], k[a][j], 0.0) for a in range(3)]
+            for j in range(3)]  # fmt: skip
+
+
+def _inverse_shift(k: list[list[F64]]) -> list[list[F64]]:
+    return [[-v for v in row] for row in k]
+
+
+def _congruent(h: F64, k: list[list[F64]], scale: F64, *, transpose: bool = False) -> F64:
+    """``Tᵀ h T`` (or ``T h Tᵀ``) with ``T = [[I, 0], [-K, I]]`` (:func:`_centring`),
+    then scaled: ``s_i s_j (·)_ij``."""
+    n = h.shape[2]
+    out = h.copy()
+    if transpose:
+        # T h Tᵀ: rows/cols of t get -K θ added: (T h Tᵀ)_tt = h_tt - K h_θt - h_tθ Kᵀ + K h_θθ Kᵀ
+        kt = [
+            [sum((k[j][a] * h[a, b] for a in range(3)), np.zeros(n)) for b in range(3)]
+            for j in range(3)
+        ]  # fmt: skip  (K h_θθ)_jb
         for j in range(3):
-            tmat[3 + j, a] = np.where(solved[3 + j], -k[j], 0.0)
-    out: F64 = np.einsum("ian,ijn,jbn->abn", tmat, h, tmat)
-    return out
+            for b in range(3):
+                out[3 + j, b] = out[b, 3 + j] = h[3 + j, b] - kt[j][b]
+        for i in range(3):
+            for j in range(i + 1):
+                v = h[3 + i, 3 + j].copy()
+                for a in range(3):
+                    v -= k[i][a] * h[a, 3 + j] + h[3 + i, a] * k[j][a] - kt[i][a] * k[j][a]
+                out[3 + i, 3 + j] = out[3 + j, 3 + i] = v
+    else:
+        ht = [
+            [sum((h[3 + i, 3 + j] * k[j][a] for j in range(3)), np.zeros(n)) for a in range(3)]
+            for i in range(3)
+        ]  # fmt: skip  (H_tt K)_ia
+        for a in range(3):
+            for j in range(3):
+                out[a, 3 + j] = out[3 + j, a] = h[a, 3 + j] - ht[j][a]
+        for a in range(3):
+            for b in range(a + 1):
+                v = h[a, b].copy()
+                for j in range(3):
+                    v -= k[j][a] * h[3 + j, b] + h[a, 3 + j] * k[j][b] - k[j][a] * ht[j][b]
+                out[a, b] = out[b, a] = v
+    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
+    return scaled
+
+
+def _scales(st: _Stats, radius: F64) -> F64:
+    """``(6, n)`` the scaling of :func:`_scaled` as a congruence ``s_i s_j``."""
+    inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
+    root = 1.0 / np.sqrt(np.where(st.wsum > 0.0, st.wsum, 1.0))
+    return np.concatenate([np.broadcast_to(inv * root, (3, radius.size)),
+                           np.broadcast_to(root, (3, radius.size))])  # fmt: skip
 
 
 def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
@@ -276,10 +357,18 @@ def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
     return out
 
 
-def _eliminate(s: F64, j: int, take: Bool) -> None:
-    """One Schur-complement step on column ``j`` where ``take`` (in place)."""
-    piv = np.where(take, s[j, j], 1.0)
-    s -= np.where(take, s[:, j][:, None] * s[j, :][None, :] / piv, 0.0)
+def _eliminate(s: F64, j: int, take: Bool, rest: list[int]) -> None:
+    """One Schur-complement step on column ``j`` where ``take``, over the entries
+    ``rest`` still to be decided (in place)."""
+    if not take.any():
+        return
+    f = np.where(take, 1.0 / np.where(take, s[j, j], 1.0), 0.0)
+    for a in rest:
+        sa = s[a, j] * f
+        for b in rest:
+            if b <= a:
+                s[a, b] -= sa * s[j, b]
+                s[b, a] = s[a, b]
 
 
 def _identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
@@ -297,24 +386,32 @@ def _identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
         for i in range(3):
             take = take_any & (best == i)
             chosen[3 + i] |= take
-            _eliminate(s, 3 + i, take)
-    for j in _KEEP_ROTATIONS:
+            _eliminate(s, 3 + i, take, [a for a in range(6) if a != 3 + i])
+    order = list(_KEEP_ROTATIONS)
+    for pos, j in enumerate(order):
         take = candidates[j] & (s[j, j] > rank_tol)
         chosen[j] = take
-        _eliminate(s, j, take)
+        _eliminate(s, j, take, order[pos + 1 :])
     return chosen
 
 
 def _largest_eigenvalue(h: F64, keep: Bool) -> F64:
     """Power iteration for the largest eigenvalue of ``h`` on the ``keep`` coordinates."""
-    v = np.where(keep, np.linspace(1.0, 0.5, 6)[:, None], 0.0)
-    lam = np.zeros(h.shape[2])
+    # Start from the column of the largest diagonal entry (its eigenvector's direction
+    # dominates there), a few steps then suffice.
+    n = h.shape[2]
+    diag = np.stack([np.where(keep[i], h[i, i], -np.inf) for i in range(6)])
+    col = np.argmax(diag, axis=0)
+    v = np.where(
+        keep, np.stack([np.choose(col, [h[i, j] for j in range(6)]) for i in range(6)]), 0.0
+    )
+    lam = np.zeros(n)
     for _ in range(_POWER_STEPS):
         hv = np.einsum("ijn,jn->in", h, v)
-        lam = np.sqrt(np.sum(hv * hv, axis=0))
+        lam = np.sqrt(np.einsum("in,in->n", hv, hv))
         v = hv / np.where(lam > 0.0, lam, 1.0)
     hv = np.einsum("ijn,jn->in", h, v)
-    return np.asarray(np.sum(v * hv, axis=0))  # Rayleigh quotient
+    return np.asarray(np.einsum("in,in->n", v, hv))
 
 
 def _names(flags: Bool) -> list[str]:
@@ -427,12 +524,12 @@ def _lsq_surface(
 
     # ---- identifiability at the identity
     zero = np.zeros((3, n))
-    h0, _, _ = _normal_equations(st, zero, zero)
+    h, g = _normal_equations(st, zero, zero)
     radius, centre = _scale(st)
     candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
     if fixed is not None:
         candidates &= fixed.T
-    solved = _identify(_scaled(h0, st, radius), candidates, rank_tol)
+    solved = _identify(_scaled(h, st, radius), candidates, rank_tol)
     if fixed is not None:
         lost = (candidates & ~solved) | (fixed.T & ~candidates)
         bad = np.flatnonzero(lost.any(axis=0) & constrained & ~degenerate)
@@ -447,21 +544,25 @@ def _lsq_surface(
         f"({', '.join(p for p, f in zip(PARAMS, free, strict=True) if f)})",
     )
 
-    # ---- Gauss-Newton on the solved parameters
+    # ---- Gauss-Newton on the solved parameters, from the identity (whose normal
+    # equations are at hand) or from the point features' lsq6
     held = ~solved | degenerate[None, :]
     angles, t = _start(nom, meas, sig, surf, used)
     angles = np.where(held[:3], 0.0, angles)
     t = np.where(held[3:], 0.0, t)
+    if np.any(angles) or np.any(t):
+        h, g = _normal_equations(st, angles, t)
     singular = np.zeros(n, dtype=bool)
     for _ in range(iterations):
-        h, g, _ = _normal_equations(st, angles, t)
         low, singular = cholesky_planes(_hold(h, held))
         step = np.where(held | singular[None, :], 0.0, cholesky_solve(low, g))
         angles = angles + step[:3]
         t = t + step[3:]
+        # Converged: the next step is of the order of this one squared (or, with
+        # residuals, this one times their tiny curvature) — below the rounding floor.
         if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(np.concatenate([angles, t])))):
-            break
-    h, _, r_surf = _normal_equations(st, angles, t)
+            break  # the normal matrix of the last iterate serves the uncertainty
+        h, g = _normal_equations(st, angles, t)
     _flag(
         degenerate,
         reasons,
@@ -475,10 +576,14 @@ def _lsq_surface(
     var = np.stack([cov[i, i] for i in range(6)])
     sigma = np.where(held | sing_final[None, :], np.nan, np.sqrt(np.maximum(var, 0.0)))
     sigma[:, ~st.known] = np.nan
-    hs = _scaled(_centred(h, np.nan_to_num(angles), centre, solved), st, radius)
-    hs_held = np.where(~held[:, None, :] & ~held[None, :, :], hs, 0.0)
-    low_s, _ = cholesky_planes(_hold(hs, held))
-    inv_s = np.where(~held[:, None, :] & ~held[None, :, :], cholesky_inverse(low_s), 0.0)
+    tmat = _centring(np.nan_to_num(angles), centre, solved)
+    scale = _scales(st, radius)
+    hs = _congruent(h, tmat, scale)  # Tᵀ H T, scaled
+    # (Tᵀ H T)⁻¹ = T⁻¹ H⁻¹ T⁻ᵀ, T⁻¹ = T with the shift's sign flipped.
+    inv_s = _congruent(cov, _inverse_shift(tmat), 1.0 / scale, transpose=True)
+    keep = ~held[:, None, :] & ~held[None, :, :]
+    hs_held = np.where(keep, hs, 0.0)
+    inv_s = np.where(keep, inv_s, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         condition = np.maximum(
             _largest_eigenvalue(hs_held, ~held) * _largest_eigenvalue(inv_s, ~held), 1.0
@@ -492,7 +597,7 @@ def _lsq_surface(
             for c in condition[ill]
         ]
         degenerate[ill] = True
-    return _assemble(st, used, sig, angles, t, r_surf, solved, free, degenerate, reasons,
+    return _assemble(st, used, sig, angles, t, solved, free, degenerate, reasons,
                      sigma, condition)  # fmt: skip
 
 
@@ -502,7 +607,6 @@ def _assemble(
     sig: F64,
     angles: F64,
     t: F64,
-    r_surf: F64,
     solved: Bool,
     free: tuple[bool, ...],
     degenerate: Bool,
@@ -538,7 +642,6 @@ def _assemble(
         chi2 = np.where(st.known & (dof > 0), chi / np.maximum(dof, 1), np.nan)
     fit_max = np.max(np.where(used_t, size, -np.inf), axis=0, initial=-np.inf)
     none = bad | (used_t.sum(axis=0) == 0)
-    del r_surf  # the residuals are recomputed from the final pose above
     return PoseFit(
         method=Method.SURFACE,
         rotation=rot.transpose(2, 0, 1),
@@ -606,6 +709,11 @@ def robust_surface(
     active = ~full.degenerate
     untestable = np.zeros(n, dtype=bool)
     leave_out = ~np.eye(k, dtype=bool)
+    # A part none of whose features leaves a redundant equation when left out needs no
+    # leave-one-out fits to know it cannot be tested (3-2-1, 1-D, ...).
+    possible = np.any(n_eq.sum(axis=1)[:, None] - n_eq - n_dof[:, None] >= 1, axis=1)
+    untestable |= active & ~possible
+    active &= possible
     for first in [True] + [False] * (k - 1):
         idx = np.flatnonzero(active)
         if idx.size == 0:
@@ -627,7 +735,7 @@ def robust_surface(
         testable = used[idx] & ~loo.degenerate.reshape(na, k) & (spare >= 1)
         cost = np.where(testable & np.isfinite(cost), cost, np.inf)
         if first:
-            untestable[idx] = ~np.isfinite(cost).any(axis=1)
+            untestable[idx] |= ~np.isfinite(cost).any(axis=1)
         worst = np.argmin(cost, axis=1)
         rows = np.arange(na)
         reject = np.isfinite(cost[rows, worst]) & (ratio[rows, worst, worst] > 1.0)

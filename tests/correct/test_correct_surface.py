@@ -163,7 +163,8 @@ def test_points_only_through_the_surface_solver_is_lsq6() -> None:
     np.testing.assert_allclose(a.translation, b.translation, atol=1e-9)
     np.testing.assert_allclose(a.sigma, b.sigma, rtol=1e-6)
     # The same measure, in Euler angles rather than the rotation vector of lsq6.
-    np.testing.assert_allclose(a.condition, b.condition, rtol=0.15)
+    # (estimated by power iteration: a lower bound within some 20 %)
+    np.testing.assert_allclose(a.condition, b.condition, rtol=0.25)
 
 
 def test_locks_remove_their_parameters() -> None:
