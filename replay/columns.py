@@ -16,7 +16,13 @@ import numpy.typing as npt
 import pyarrow as pa
 import pyarrow.compute as pc
 
-__all__ = ["PART_EXTRA_INFO", "PART_INFO", "REQUIRED_COLUMNS", "f64_column"]
+__all__ = [
+    "OPTIONAL_COLUMNS",
+    "PART_EXTRA_INFO",
+    "PART_INFO",
+    "REQUIRED_COLUMNS",
+    "f64_column",
+]
 
 _T_W_O_COLUMNS: Final = (
     "T_W_O_x_mm",
@@ -73,6 +79,11 @@ _FEATURES_REQUIRED: Final = (
     "fitted_z_mm",
     "residual_mm",
     "outlier",
+    # Surface points (shared/CONTRACT.md): optional, tables from before them lack these.
+    "kind",
+    "normal_x",
+    "normal_y",
+    "normal_z",
 )
 _PROGRAMS_REQUIRED: Final = (
     "part_id",
@@ -95,7 +106,14 @@ _PATH_REQUIRED: Final = (
     "deviation_mm",
 )
 # Optional parts columns shown in each part's AnyValues when present (e.g. from a store).
-PART_EXTRA_INFO: Final = ("log", "source_file", "source_sha256", "source_part_seq")
+PART_EXTRA_INFO: Final = (
+    "dofs",
+    "dof_locked",
+    "log",
+    "source_file",
+    "source_sha256",
+    "source_part_seq",
+)
 
 REQUIRED_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = MappingProxyType(
     {
@@ -106,6 +124,12 @@ REQUIRED_COLUMNS: Final[Mapping[str, tuple[str, ...]]] = MappingProxyType(
     }
 )
 """The columns :func:`write_recording` reads from each table (read only these)."""
+
+OPTIONAL_COLUMNS: Final[Mapping[str, frozenset[str]]] = MappingProxyType(
+    {"features": frozenset({"kind", "normal_x", "normal_y", "normal_z"})}
+)
+"""Of :data:`REQUIRED_COLUMNS`, those a table may lack (it was written before them): a
+missing ``kind`` / ``normal_*`` is null, i.e. every feature a point."""
 
 
 def f64_column(table: pa.Table, name: str) -> npt.NDArray[np.float64]:

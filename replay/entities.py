@@ -54,6 +54,7 @@ _RED: Final = (234, 67, 53)
 _ORANGE: Final = (251, 140, 0)
 _GREY: Final = (158, 158, 158)
 _MAGENTA: Final = (200, 60, 200)
+_CYAN: Final = (0, 188, 212)  # surface points (touch searches) and their normals
 
 GRID_SPACING_MM: Final = 50.0
 """One grid line every this many millimetres (every tenth line when zoomed out)."""
@@ -61,6 +62,8 @@ _DEFAULT_PART_SIZE_MM: Final = (400.0, 300.0, 50.0)
 # Negative radii are UI points: the same on screen at any zoom.
 _LINE_UI: Final = -1.5
 _POINT_UI: Final = -5.0
+_ARROW_UI: Final = -3.0
+_SURFACE_UI: Final = -6.0
 _EYE_DIRECTION: Final = (-0.35, -1.0, 0.75)  # in the part's frame: front left, above
 _EYE_DISTANCE_PER_DIAGONAL: Final = 1.25  # eye distance / the part's xy diagonal
 
@@ -79,6 +82,23 @@ _SERIES: Final = (
 )
 _DEVIATION: Final = f"{METRICS}/deviation/executed_mm"
 _OFFSETS: Final = ("A_deg", "B_deg", "C_deg", "px_mm", "py_mm", "pz_mm")
+DOFS: Final = ("A", "C", "B", "px", "py", "pz")
+"""The pose parameters in the contract's order, as ``parts/dofs`` names them."""
+
+_NORMAL_ARROW_SHARE: Final = 0.1
+_NORMAL_ARROW_RANGE_MM: Final = (10.0, 60.0)
+
+
+def normal_arrow_mm(part_size_mm: tuple[float, float, float] | None) -> float:
+    """How long a surface point's normal is drawn: a tenth of the parts' typical xy
+    diagonal (50 mm for a 400 × 300 plate), within 10–60 mm, whole millimetres; short
+    beside the part, long enough to tell its direction from the camera's distance."""
+    size = _DEFAULT_PART_SIZE_MM if part_size_mm is None else part_size_mm
+    diagonal = float(np.hypot(size[0], size[1]))
+    if not np.isfinite(diagonal):
+        diagonal = float(np.hypot(*_DEFAULT_PART_SIZE_MM[:2]))
+    lo, hi = _NORMAL_ARROW_RANGE_MM
+    return float(np.clip(round(_NORMAL_ARROW_SHARE * diagonal), lo, hi))
 
 
 def part_entity_path(part_id: str) -> str:
@@ -94,6 +114,16 @@ def fixture_entity_path(fixture_id: str) -> str:
 def _escape(text: str) -> str:
     # An empty segment is not a valid entity path part; show a placeholder instead.
     return str(rr.escape_entity_path_part(text if text else _EMPTY_ID))
+
+
+def held_dofs(dofs: str) -> tuple[str, ...]:
+    """The parameters a part's ``dofs`` (e.g. ``"C,px,py,pz"``) leave out, held at 0, in
+    the contract's order; none when ``dofs`` is empty (no solution, or a table from
+    before ``dofs``: nothing is known to be held)."""
+    if not dofs:
+        return ()
+    solved = {d.strip() for d in dofs.split(",")}
+    return tuple(d for d in DOFS if d not in solved)
 
 
 def _md(text: str) -> str:

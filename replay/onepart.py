@@ -23,6 +23,7 @@ from replay.entities import (
     PART_RESIDUALS,
     PART_SUMMARY,
     _md,
+    held_dofs,
 )
 
 F64 = npt.NDArray[np.float64]
@@ -33,6 +34,7 @@ Mask = npt.NDArray[np.bool_]
 # --------------------------------------------------------------------------- one part
 
 _GATES: Final = ("translation_mm", "rotation_deg", "fit_rms_mm", "fit_max_mm", "path_max_mm")
+_NM_DIGITS: Final = 6  # decimals of a millimetre: 1 nm
 _GATE_FINDING: Final = re.compile(r"\b(\w+) (\S+) > (\S+)")
 
 
@@ -53,6 +55,14 @@ def _tolerances(lineage: Mapping[str, str]) -> dict[str, float]:
 
 def _num(value: float, digits: int = 4) -> str:
     return f"{value:.{digits}g}" if np.isfinite(value) else "–"
+
+
+def _signed(value: float, digits: int = 4) -> str:
+    """``+0.012``: a surface point's residual with its sign; ``±0`` below a nanometre (an
+    exactly determined pattern's residuals are rounding noise, without a sign)."""
+    if not np.isfinite(value):
+        return "–"
+    return f"{value:+.{digits}g}" if round(value, _NM_DIGITS) != 0 else "±0"
 
 
 def _write_part_summaries(w: _Writer, s: _Shift, lineage: Mapping[str, str]) -> None:
@@ -78,7 +88,9 @@ def _write_part_summaries(w: _Writer, s: _Shift, lineage: Mapping[str, str]) -> 
         if rows.size and np.isfinite(residual).any():
             w.at_part(int(s.seq[i]), int(s.start_ns[i]) if s.has_t[i] else None)
             colour = _RED if bool(s.outlier[rows].any()) else _MAGENTA
-            w.log(PART_RESIDUALS, rr.BarChart(np.nan_to_num(residual), color=colour))
+            # Rounded to 1 nm: the bars of an exact fit's 1e-16 noise would fill the chart.
+            bars = np.round(np.nan_to_num(residual), _NM_DIGITS) + 0.0  # no -0.0
+            w.log(PART_RESIDUALS, rr.BarChart(bars, color=colour))
     w.by_part(
         PART_SUMMARY,
         s,
@@ -109,10 +121,18 @@ def _part_summary(
     ]
     if reason:
         lines += ["", f"**{_md(reason)}**"]
+    held = held_dofs(s.dofs[i])
+    if s.dofs[i]:
+        lines += [
+            "",
+            f"dofs **{_md(s.dofs[i])}**" + (f" · held at 0: {', '.join(held)}" if held else ""),
+        ]
     lines += ["", "| offset T_O_M | value | σ |", "|---|---:|---:|"]
-    lines += [
-        f"| {name} | {_num(s.values[name][i])} | {_num(s.sigma[name][i], 2)} |" for name in _OFFSETS
-    ]
+    for name in _OFFSETS:
+        if name.split("_")[0] in held:  # not measured: no value, no sigma
+            lines.append(f"| {name} | held at 0 |  |")
+        else:
+            lines.append(f"| {name} | {_num(s.values[name][i])} | {_num(s.sigma[name][i], 2)} |")
     lines += ["", "| gate | value | limit | |", "|---|---:|---:|---|"]
     for gate in _GATES:
         value = float(gate_values[gate][i])
@@ -126,11 +146,14 @@ def _part_summary(
         lines.append(f"| {gate} | {_num(value)} | {_md(limit)} | {verdict} |")
     rows = s.feature_groups.rows(i)
     if rows.size:
-        lines += ["", "| feature | residual (mm) | |", "|---|---:|---|"]
+        # A surface point's residual is signed (out of the material positive).
+        lines += ["", "| feature | kind | residual (mm) | |", "|---|---|---:|---|"]
         lines += [
-            f"| {_md(f)} | {_num(r)} | {'outlier' if o else ''} |"
-            for f, r, o in zip(
+            f"| {_md(f)} | {'surface' if sf else 'point'} | "
+            f"{_signed(r) if sf else _num(r)} | {'outlier' if o else ''} |"
+            for f, sf, r, o in zip(
                 s.feature_id[rows].tolist(),
+                s.surface[rows].tolist(),
                 s.residual_mm[rows].tolist(),
                 s.outlier[rows].tolist(),
                 strict=True,

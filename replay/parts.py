@@ -25,7 +25,9 @@ import rerun as rr
 
 from replay.entities import (
     _ACTUAL_AXIS_MM,
+    _ARROW_UI,
     _BLUE,
+    _CYAN,
     _GREEN,
     _GREY,
     _LINE_UI,
@@ -34,6 +36,7 @@ from replay.entities import (
     _ORANGE,
     _POINT_UI,
     _RED,
+    _SURFACE_UI,
 )
 
 if TYPE_CHECKING:
@@ -75,15 +78,26 @@ class _Ragged:
         return self.order[np.arange(total) + first], lengths
 
 
+def _signed_mm(r: float) -> str:
+    """``" +0.012 mm"``; ``" ±0.000 mm"`` when it rounds to 0 (no sign to speak of)."""
+    return f" {r:+.3f} mm" if round(r, 3) != 0 else " ±0.000 mm"
+
+
 def _splat(values: Sequence[Any], n: int) -> Any:
     """One value per row (rerun broadcasts a single instance over a row's points)."""
     return np.tile(np.asarray(values), (n, 1)) if n else np.zeros((0, len(values)))
 
 
 def write_parts(
-    w: _Writer, s: _Shift, roots: Sequence[str], shared: bool, residual_scale: float
+    w: _Writer,
+    s: _Shift,
+    roots: Sequence[str],
+    shared: bool,
+    residual_scale: float,
+    normal_mm: float,
 ) -> None:
-    """Every part's subtree under ``roots[i]`` (see the module docstring)."""
+    """Every part's subtree under ``roots[i]`` (see the module docstring); surface
+    points' normals drawn ``normal_mm`` long."""
     if s.n == 0:
         return
     everyone = np.arange(s.n)
@@ -98,7 +112,7 @@ def write_parts(
     by_root: dict[str, list[int]] = {}
     for i, root in enumerate(roots):
         by_root.setdefault(root, []).append(i)
-    feats = _Features.build(s, residual_scale)
+    feats = _Features.build(s, residual_scale, normal_mm)
     paths = _Paths.build(s)
     for root, members in by_root.items():
         group = np.asarray(members, dtype=np.int64)
@@ -165,34 +179,42 @@ def _transform(t: F64, q_wxyz: F64, axis_mm: float) -> Columns:
 
 
 class _Features:
-    """Per feature entity (nominal, measured, outliers, residuals) its rows per part and
-    how to make its columns for a selection of parts."""
+    """Per feature entity (nominal, measured, surface, outliers, normals, residuals) its
+    rows per part and how to make its columns for a selection of parts."""
 
     def __init__(self, entities: dict[str, tuple[_Ragged, Columns]]) -> None:
         self.entities = entities
 
     @staticmethod
-    def build(s: _Shift, residual_scale: float) -> _Features:
+    def build(s: _Shift, residual_scale: float, normal_mm: float) -> _Features:
         n = s.n
         fid = s.feature_id
         nominal, measured, fitted = s.nominal_O, s.measured_O, s.fitted_O
+        surface = s.surface
+        kind = np.where(surface, "surface", "point").astype(object)
+        # A point's residual is a distance; a surface point's is signed (along R·n), and
+        # without one (no solution) there is none to show.
         res = np.where(
-            np.isfinite(s.residual_mm), s.residual_mm, np.linalg.norm(measured - fitted, axis=1)
+            np.isfinite(s.residual_mm) | surface,
+            s.residual_mm,
+            np.linalg.norm(measured - fitted, axis=1),
         )
         placed = np.zeros(len(fid), dtype=np.bool_)  # points of parts with a usable T_W_O
         g = s.feature_groups
         placed[g.order] = np.repeat(s.W_O_ok, g.stop - g.start)
         m_ok = placed & np.isfinite(measured).all(axis=1)
         nominal_rows = _Ragged.of(g, placed & np.isfinite(nominal).all(axis=1), n)
-        inliers = _Ragged.of(g, m_ok & ~s.outlier, n)
+        inliers = _Ragged.of(g, m_ok & ~s.outlier & ~surface, n)
+        touches = _Ragged.of(g, m_ok & ~s.outlier & surface, n)
         outliers = _Ragged.of(g, m_ok & s.outlier, n)
+        normals = _Ragged.of(g, m_ok & surface & np.isfinite(s.normal).all(axis=1), n)
         arrows = _Ragged.of(g, m_ok & np.isfinite(fitted).all(axis=1), n)
         # The residual of a part whose residuals are all finite; an empty cell for any
         # other (a NaN would also make equal recordings compare unequal).
         res_finite = np.isfinite(res)
 
         def values(rows: I64, lengths: I64) -> list[Any]:
-            """Feature ids and residuals for the selection panel."""
+            """Feature ids, kinds and residuals for the selection panel."""
             starts = np.cumsum(lengths) - lengths
             all_ok = np.ones(lengths.size, dtype=np.bool_)
             has = lengths > 0
@@ -200,11 +222,23 @@ class _Features:
                 all_ok[has] = np.logical_and.reduceat(res_finite[rows], starts[has])
             keep = np.repeat(all_ok, lengths)
             return [
-                *rr.AnyValues.columns(feature_id=fid[rows].tolist()).partition(lengths),
+                *rr.AnyValues.columns(
+                    feature_id=fid[rows].tolist(), kind=kind[rows].tolist()
+                ).partition(lengths),
                 *rr.AnyValues.columns(residual_mm=res[rows][keep]).partition(
                     np.where(all_ok, lengths, 0)
                 ),
             ]
+
+        def labels(rows: I64, suffix: str) -> list[str]:
+            """``"hole 1 0.010 mm"``; a surface point's residual with its sign."""
+            out = []
+            for f, r, sf in zip(
+                fid[rows].tolist(), res[rows].tolist(), surface[rows].tolist(), strict=True
+            ):
+                value = "" if not np.isfinite(r) else _signed_mm(r) if sf else f" {r:.3f} mm"
+                out.append(f"{f}{suffix}{value}")
+            return out
 
         def points_nominal(sel: I64) -> Iterable[Any]:
             rows, lengths = nominal_rows.take(sel)
@@ -216,22 +250,36 @@ class _Features:
                 *rr.AnyValues.columns(feature_id=fid[rows].tolist()).partition(lengths),
             ]
 
-        def points_measured(ragged: _Ragged, colour: tuple[int, int, int], suffix: str) -> Columns:
+        def points_measured(
+            ragged: _Ragged, colour: tuple[int, int, int], suffix: str, radius: float | None = None
+        ) -> Columns:
             def make(sel: I64) -> Iterable[Any]:
                 rows, lengths = ragged.take(sel)
-                labels = [
-                    f"{f}{suffix}" + (f" {r:.3f} mm" if np.isfinite(r) else "")
-                    for f, r in zip(fid[rows].tolist(), res[rows].tolist(), strict=True)
-                ]
+                radii = {} if radius is None else {"radii": np.full(sel.size, radius)}
                 return [
-                    *rr.Points3D.columns(positions=measured[rows], labels=labels).partition(
-                        lengths
-                    ),
-                    *rr.Points3D.columns(colors=_splat(colour, sel.size)),
+                    *rr.Points3D.columns(
+                        positions=measured[rows], labels=labels(rows, suffix)
+                    ).partition(lengths),
+                    *rr.Points3D.columns(colors=_splat(colour, sel.size), **radii),
                     *values(rows, lengths),
                 ]
 
             return make
+
+        def normal_arrows(sel: I64) -> Iterable[Any]:
+            # From the measured point along the face's nominal normal (out of the
+            # material), in {O}: the line the search ran along, backwards.
+            rows, lengths = normals.take(sel)
+            colours = np.where(s.outlier[rows, None], _RED, _CYAN).astype(np.uint8)
+            return [
+                *rr.Arrows3D.columns(
+                    origins=measured[rows],
+                    vectors=s.normal[rows] * normal_mm,
+                    colors=colours,
+                ).partition(lengths),
+                *rr.Arrows3D.columns(radii=np.full(sel.size, _ARROW_UI)),
+                *values(rows, lengths),
+            ]
 
         def residual_arrows(sel: I64) -> Iterable[Any]:
             rows, lengths = arrows.take(sel)
@@ -249,7 +297,10 @@ class _Features:
             {
                 "nominal": (nominal_rows, points_nominal),
                 "measured": (inliers, points_measured(inliers, _GREEN, "")),
+                # Over the nominal point (blue, a millimetre or so away along the normal).
+                "surface": (touches, points_measured(touches, _CYAN, "", _SURFACE_UI)),
                 "outliers": (outliers, points_measured(outliers, _RED, " outlier")),
+                "normals": (normals, normal_arrows),
                 "residuals": (arrows, residual_arrows),
             }
         )

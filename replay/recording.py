@@ -24,11 +24,16 @@ recursively cleared at the next part's index (see :mod:`replay.parts`)::
                                              bounding box (centre in x, y; bottom in z);
                                              the 3-D views' origin: the camera follows it
     /world/fixtures/{fixture}/nominal        Transform3D T_W_O per part, TransformAxes3D
-    {root}                                   AnyValues: ids, label, status, method, ...
+    {root}                                   AnyValues: ids, label, status, method, dofs, ...
     {root}/nominal                           Transform3D T_W_O ({O} of this part), axes
     {root}/nominal/features/nominal          Points3D, workpiece coords
-    {root}/nominal/features/measured         Points3D, {O}, inliers
-    {root}/nominal/features/outliers         Points3D, {O}, rejected points
+    {root}/nominal/features/measured         Points3D, {O}, inlier point features
+    {root}/nominal/features/surface          Points3D, {O}, inlier surface points (touch
+                                             searches), labelled with the signed residual
+    {root}/nominal/features/outliers         Points3D, {O}, rejected features (both kinds)
+    {root}/nominal/features/normals          Arrows3D per surface point: from the measured
+                                             point along its nominal normal (out of the
+                                             material), {O}; normal_arrow_mm long
     {root}/nominal/features/residuals        Arrows3D fitted → measured, scaled
     {root}/actual                            Transform3D T_W_M = T_W_O · T_O_M, axes
     {root}/paths/nominal                     LineStrips3D, {W}
@@ -72,7 +77,7 @@ import pyarrow.compute as pc
 import rerun as rr
 
 from replay.blueprint import default_blueprint
-from replay.columns import PART_EXTRA_INFO, PART_INFO, REQUIRED_COLUMNS
+from replay.columns import OPTIONAL_COLUMNS, PART_EXTRA_INFO, PART_INFO, REQUIRED_COLUMNS
 from replay.columns import f64_column as _f64
 from replay.entities import (
     _DEVIATION,
@@ -96,6 +101,8 @@ from replay.entities import (
     Layout,
     _md,
     fixture_entity_path,
+    held_dofs,
+    normal_arrow_mm,
     part_entity_path,
 )
 from replay.errors import MissingColumnsError, ReplayError
@@ -209,6 +216,7 @@ def write_recording(
         ("path", path_samples),
     ):
         missing = set(REQUIRED_COLUMNS[name]) - set(table.column_names)
+        missing -= OPTIONAL_COLUMNS.get(name, frozenset())
         if missing:
             raise MissingColumnsError(name, missing)
 
@@ -358,6 +366,7 @@ class _Shift:
     label: list[str]  # part_id, or part_id#k for the k-th run of the same id
     entity: list[str]
     info: dict[str, list[str]]
+    dofs: list[str]  # parts/dofs, "" where null or absent
     seq: I64
     start_ns: I64
     has_t: Mask
@@ -376,7 +385,9 @@ class _Shift:
     nominal_O: F64  # workpiece coordinates, shown at the nominal pose, i.e. in {O}
     measured_O: F64
     fitted_O: F64
-    residual_mm: F64
+    residual_mm: F64  # point: |measured - fitted|; surface point: signed, along R·n
+    surface: Mask  # kind == "surface" (or, without a kind, a finite normal)
+    normal: F64  # a surface point's unit normal, workpiece coordinates; NaN for a point
     feature_groups: _Groups
     program_nominal_W: F64
     program_corrected_W: F64
@@ -439,6 +450,7 @@ class _Shift:
         q_W_M = _quat_mul_wxyz(q_W_O, q_O_M)
         t_W_M = _quat_rotate_wxyz(q_W_O, t_O_M) + t_W_O
 
+        surface, normal = _feature_kinds(features)
         ids = pa.array(seq_arr, type=pa.int64())
         unmatched: dict[str, int] = {}
 
@@ -466,6 +478,7 @@ class _Shift:
             label=label,
             entity=entity,
             info={name: _strings(parts, name) for name in PART_INFO} | extra_info,
+            dofs=extra_info.get("dofs", [""] * n),
             seq=seq_arr,
             start_ns=start_ns,
             has_t=has_t,
@@ -492,6 +505,8 @@ class _Shift:
             measured_O=_xyz(features, "measured_"),
             fitted_O=_xyz(features, "fitted_"),
             residual_mm=_f64(features, "residual_mm"),
+            surface=surface,
+            normal=normal,
             feature_groups=_Groups.build(f_codes, n),
             program_nominal_W=_xyz(programs, "nominal_"),
             program_corrected_W=_xyz(programs, ""),
@@ -506,6 +521,28 @@ class _Shift:
             path_decimated=len(kept) < path_total,
             unmatched=unmatched,
         )
+
+
+def _feature_kinds(features: pa.Table) -> tuple[Mask, F64]:
+    """Per feature row: is it a surface point, and its unit normal (NaN for a point).
+
+    ``kind`` decides where it is given; a row without one (a table from before surface
+    points) is a surface point when it has a finite, non-zero normal."""
+    n = features.num_rows
+    names = set(features.column_names)
+    if {"normal_x", "normal_y", "normal_z"} <= names:
+        normal = _xyz(features, "normal_", "")
+    else:
+        normal = np.full((n, 3), np.nan)
+    length = np.linalg.norm(normal, axis=1) if n else np.zeros(0)
+    usable = np.isfinite(normal).all(axis=1) & (length > 1e-9)
+    kind = _strings(features, "kind") if "kind" in names else [""] * n
+    surface = np.array(
+        [k == "surface" or (not k and u) for k, u in zip(kind, usable.tolist(), strict=True)],
+        dtype=np.bool_,
+    )
+    unit = normal / np.where(usable, length, 1.0)[:, None]
+    return surface, np.where((surface & usable)[:, None], unit, np.nan)
 
 
 def _part_entities(part_ids: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -694,14 +731,15 @@ def _write_all(
     per_part: bool,
 ) -> None:
     w.log(WORLD, rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    _write_notes(w, s, lineage, residual_scale, max_points)
+    normal_mm = normal_arrow_mm(focus.size_mm)
+    _write_notes(w, s, lineage, residual_scale, max_points, normal_mm)
     _write_fixtures(w, s)
     _write_focus(w, s, focus)
     _write_series(w, s)
     _write_status(w, s)
     _write_executed(w, s)
     roots = s.entity if per_part else [PART] * s.n
-    write_parts(w, s, roots, not per_part, residual_scale)
+    write_parts(w, s, roots, not per_part, residual_scale, normal_mm)
 
 
 def _write_notes(
@@ -710,6 +748,7 @@ def _write_notes(
     lineage: Mapping[str, str],
     residual_scale: float,
     max_points: int | None,
+    normal_mm: float,
 ) -> None:
     shown = {k: str(v) for k, v in lineage.items() if str(v)}  # AnyValues drops "" anyway
     if shown:
@@ -737,6 +776,11 @@ def _write_notes(
         "nominal pose. `actual` is `T_W_M = T_W_O · T_O_M`.\n"
         f"- Residual arrows (fitted → measured) are drawn **×{residual_scale:g}**; labels "
         "give the true residual. Outliers are red.\n"
+        "- Surface points (touch searches) are cyan, labelled with the signed distance "
+        "from the fitted face (+ out of the material); the cyan arrow at each is its "
+        f"face's normal ({normal_mm:g} mm long): the face the search "
+        "touched. Parameters a part's features do not determine are held at 0 "
+        "(`dofs`, and `held` in the part status).\n"
         "- Paths: nominal grey, corrected green, executed orange.\n"
         f"- {path_note}\n"
         + (f"- Rows without a matching part, not shown: {unmatched}\n" if unmatched else "")
@@ -793,10 +837,11 @@ def _scalar_columns(values: F64) -> Callable[[I64], Iterable[Any]]:
 
 def _write_status(w: _Writer, s: _Shift) -> None:
     status, method, reason = s.info["status"], s.info["method"], s.info["status_reason"]
+    held = [", held " + ",".join(h) if h else "" for h in map(held_dofs, s.dofs)]
     text = np.array(
         [
-            f"{pid}: {st} [{me}]" + (f" — {re}" if re else "")
-            for pid, st, me, re in zip(s.label, status, method, reason, strict=True)
+            f"{pid}: {st} [{me}{hd}]" + (f" — {re}" if re else "")
+            for pid, st, me, hd, re in zip(s.label, status, method, held, reason, strict=True)
         ],
         dtype=object,
     )

@@ -426,7 +426,7 @@ def test_one_part_gets_the_part_layout(tmp_path: Path, tables: Tables) -> None:
     assert doc[0].startswith(f"## {NASTY_ID}: out_of_tolerance")
     assert "| fit_max_mm | 0.06 | 0.5 | ✗ over |" in doc[0]  # the gate it failed, its limit
     assert "| fit_rms_mm | 0.03 |  | ✓ |" in doc[0]
-    assert "| hole 3 | 0.5001 | outlier |" in doc[0]
+    assert "| hole 3 | point | 0.5001 | outlier |" in doc[0]
     (bars,) = _column(batches["/part/residual_mm"], "BarChart:values")
     assert len(bars) == 1
     # The camera's frame: T_W_O's rotation, at the part's bounding box.
