@@ -122,11 +122,8 @@ def _part_summary(
     if reason:
         lines += ["", f"**{_md(reason)}**"]
     held = held_dofs(s.dofs[i])
-    if s.dofs[i]:
-        lines += [
-            "",
-            f"dofs **{_md(s.dofs[i])}**" + (f" · held at 0: {', '.join(held)}" if held else ""),
-        ]
+    if held:  # all six solved: every row below has its value and sigma
+        lines += ["", f"dofs **{_md(s.dofs[i])}** · held at 0: {', '.join(held)}"]
     lines += ["", "| offset T_O_M | value | σ |", "|---|---:|---:|"]
     for name in _OFFSETS:
         if name.split("_")[0] in held:  # not measured: no value, no sigma
