@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -128,6 +129,49 @@ def json_baseline(path: Path) -> None:
             json.loads(m.data)
 
 
+def _command_env() -> dict[str, str]:
+    """The environment of an installed command: bytecode cached (an editable install run
+    with PYTHONDONTWRITEBYTECODE would compile every module at every start)."""
+    env = dict(os.environ)
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
+
+
+def ingest_command(path: Path, store: Path) -> float:
+    """Wall seconds of one ``posetrail ingest PATH --out STORE`` into a fresh store."""
+    exe = Path(sys.executable).with_name("posetrail")
+    shutil.rmtree(store, ignore_errors=True)
+    t = time.perf_counter()
+    subprocess.run(
+        [str(exe), "ingest", str(path), "--out", str(store)],
+        check=True,
+        capture_output=True,
+        env=_command_env(),
+    )
+    return time.perf_counter() - t
+
+
+def command_row(path: Path, root: Path, n: int, base_rate: float, repeat: int = 3) -> str:
+    """The ``posetrail ingest`` command against the mcap-ros2-support baseline: whole
+    wall time (start-up included) and with start-up subtracted, start-up being the same
+    command on a 10-message log of the same kind (interpreter, imports, an empty commit)."""
+    tiny = root / "tiny-ros2.mcap"
+    write_ros2(tiny, 10)
+    ingest_command(tiny, root / "store")  # warm-up: bytecode, page cache
+    whole = start = float("inf")
+    for _ in range(repeat):  # best of, interleaved
+        whole = min(whole, ingest_command(path, root / "store"))
+        start = min(start, ingest_command(tiny, root / "store"))
+    net = whole - start
+    return (
+        f"| ros2, `posetrail ingest` command | {n / whole / 1e6:.2f}M/s ({whole:.2f} s whole;"
+        f" {n / net / 1e6:.2f}M/s, {net:.2f} s, start-up {start:.2f} s subtracted) |"
+        f" mcap-ros2-support iter_decoded_messages: {base_rate / 1e6:.3f}M/s |"
+        f" {n / whole / base_rate:.1f}× whole, {n / net / base_rate:.1f}× start-up subtracted"
+        " | | |"
+    )
+
+
 def rerun_convert(path: Path, out: Path) -> None:
     exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
     subprocess.run(
@@ -186,6 +230,8 @@ def main() -> int:
     ap.add_argument("--messages", type=int, default=1_000_000)
     ap.add_argument("--no-rss", action="store_true")
     ap.add_argument("--rss-hours", type=float, nargs=2, default=(1.0, 8.0))
+    ap.add_argument("--encodings", nargs="+", default=["ros2", "json", "protobuf"])
+    ap.add_argument("--no-record", action="store_true", help="print, do not write RESULTS.md")
     args = ap.parse_args()
     n = args.messages
     rows = []
@@ -197,9 +243,11 @@ def main() -> int:
             ("json", write_json),
             ("protobuf", write_protobuf),
         ):
+            if enc not in args.encodings:
+                continue
             files[enc] = root / f"tcp-{enc}.mcap"
             writer(files[enc], n)
-        posetrail(files["ros2"])  # warm-up: imports, first-call costs
+        posetrail(next(iter(files.values())))  # warm-up: imports, first-call costs
         for enc, path in files.items():
             mine, s_mine = _rate(lambda p=path: posetrail(p), n)
             if enc == "ros2":
@@ -218,6 +266,9 @@ def main() -> int:
                 f"{rr / 1e6:.2f}M/s ({s_rr:.2f} s) | {mine / rr:.2f}× |"
             )
             print(rows[-1], flush=True)
+            if enc == "ros2":  # the whole command, against the same baseline figure
+                rows.append(command_row(path, root, n, base))
+                print(rows[-1], flush=True)
         rss_rows = []
         if not args.no_rss:
             for hours in args.rss_hours:
@@ -234,7 +285,10 @@ def main() -> int:
         "",
         f"{n} TCP poses per file, zstd chunks of 1 MiB, one core (single process); whole",
         "`read_log` (sha256, scan, decompress, decode, canonical Arrow table) against each",
-        "baseline on the same file in the same run.",
+        "baseline on the same file in the same run. The `posetrail ingest` row is the real",
+        "command in a child process (read, Parquet store commit, report; bytecode cached, as",
+        "installed), best of 3, whole and with start-up subtracted (start-up: the same",
+        "command on a 10-message log), against the ros2 row's baseline run.",
         "",
         "| encoding | posetrail | baseline | vs baseline | `rerun mcap convert` | vs rerun |",
         "|---|---|---|---|---|---|",
@@ -251,7 +305,8 @@ def main() -> int:
             "|---|---|---|---|---|",
             *rss_rows,
         ]
-    record("Ingest throughput (bench/ingest.py)", "\n".join(body))
+    if not args.no_record:
+        record("Ingest throughput (bench/ingest.py)", "\n".join(body))
 
     return 0
 

@@ -104,8 +104,17 @@ def _bools(values: Mask) -> pa.Array:
 
 
 def repeat_str(value: str, n: int) -> pa.Array:
-    indices = arrow(np.zeros(n, dtype=np.int64))
-    return pa.DictionaryArray.from_arrays(indices, pa.array([value], pa.string())).cast(pa.string())
+    """``value`` ``n`` times as a string array, built from its buffers (a dictionary cast
+    costs twice as much, and ``pa.array`` imports pandas at its first call)."""
+    data = value.encode("utf-8")
+    if n * len(data) >= 2**31:  # beyond int32 offsets: a dictionary array, cast
+        one = pa.StringArray.from_buffers(
+            1, pa.py_buffer(np.array([0, len(data)], np.int32)), pa.py_buffer(data)
+        )
+        indices = arrow(np.zeros(n, dtype=np.int64))
+        return pa.DictionaryArray.from_arrays(indices, one).cast(pa.string())
+    offsets = np.arange(n + 1, dtype=np.int32) * np.int32(len(data))
+    return pa.StringArray.from_buffers(n, pa.py_buffer(offsets), pa.py_buffer(data * n))
 
 
 def align(o: I64, a: int) -> I64:

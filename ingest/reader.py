@@ -27,6 +27,7 @@ from mcap.records import Channel, Schema
 
 from . import fastscan as fs
 from . import wellknown as wk
+from .arrowbuild import empty_table, int64_values, numbers, table_from_rows
 from .decode import decode_channel, supported
 from .errors import UnreadableLogError
 from .mapped import MAPPED_FEATURES, MappedDecoder
@@ -96,8 +97,8 @@ class IngestResult:
 
 def report_tables(reports: list[FileReport], version: str) -> tuple[pa.Table, pa.Table]:
     """The `ingest/` table (one row per file) and the per-topic accounting table."""
-    files = pa.Table.from_pylist([r.row(version) for r in reports], schema=INGEST_REPORT)
-    topics = pa.Table.from_pylist(
+    files = table_from_rows([r.row(version) for r in reports], INGEST_REPORT)
+    topics = table_from_rows(
         [
             {
                 "source_file": r.source_file,
@@ -115,7 +116,7 @@ def report_tables(reports: list[FileReport], version: str) -> tuple[pa.Table, pa
             for r in reports
             for t in r.topics
         ],
-        schema=TOPIC_REPORT,
+        TOPIC_REPORT,
     )
     return files, topics
 
@@ -492,7 +493,10 @@ class LogReader:
         *,
         segment_rows: int | None = None,
         mapping: LogMapping | None = None,
+        sha256: str | None = None,
     ) -> None:
+        """``sha256``: the file's digest when the caller has computed it already (a
+        batch hashes every log first, to skip the current ones)."""
         p = Path(path)
         if not p.exists():
             raise UnreadableLogError(str(p), "no such file")
@@ -506,7 +510,9 @@ class LogReader:
         self.report: FileReport | None = None
         self.n_segments = 0
         # Known before any segment, so that outputs can be keyed by it as they are written.
-        self.sha256 = sha256_of(p) if not p.is_dir() else _bag_digest(bag_files(p))
+        if sha256 is None:
+            sha256 = sha256_of(p) if not p.is_dir() else _bag_digest(bag_files(p))
+        self.sha256 = sha256
 
     def segments(self) -> Iterator[dict[Role, pa.Table]]:
         if self.path.is_dir():
@@ -540,7 +546,8 @@ class LogReader:
             out: dict[Role, pa.Table] = {}
             for role in Role:
                 table = _concat_sorted(role, pending[role])
-                late = int(np.count_nonzero(table.column("log_time_ns").to_numpy() < last_cut))
+                times = int64_values(table.column("log_time_ns"))
+                late = int(np.count_nonzero(times < last_cut))
                 if late:  # chunks far out of log-time order: say so, keep the rows
                     raw.problems.append(
                         f"{late} {role.value} row(s) arrived after the segment cut at"
@@ -550,8 +557,7 @@ class LogReader:
                 if cut is None:
                     out[role], pending[role] = table, []
                     continue
-                t = table.column("log_time_ns").to_numpy()
-                k = int(np.searchsorted(t, cut, side="left"))
+                k = int(np.searchsorted(times, cut, side="left"))
                 out[role] = table.slice(0, k)
                 pending[role] = [table.slice(k)] if k < table.num_rows else []
             if resolver is not None:
@@ -611,7 +617,7 @@ def _latest_start(events: list[pa.Table], after: int, not_after: int) -> int | N
     for table in events:
         if table.num_rows == 0:
             continue
-        t = table.column("log_time_ns").to_numpy()
+        t = int64_values(table.column("log_time_ns"))
         is_start = pc.equal(table.column("event"), wk.EVENT_START).to_numpy(zero_copy_only=False)
         ok = is_start & (t > after) & (t <= not_after)
         if ok.any():
@@ -700,13 +706,13 @@ def _split_mapped(mapped: list[pa.Table], cut: int | None) -> pa.Table:
 def _concat_sorted(role: Role, chunks: list[pa.Table]) -> pa.Table:
     schema = SCHEMAS[role]
     if not chunks:
-        return schema.empty_table()
+        return empty_table(schema)
     table = pa.concat_tables(chunks) if len(chunks) > 1 else chunks[0]
-    t = table.column("log_time_ns").to_numpy()
+    t = int64_values(table.column("log_time_ns"))
     if t.size < 2 or bool(np.all(t[1:] >= t[:-1])):
         return table  # already in log-time order: the usual case, nothing to move
     order = np.argsort(t, kind="stable")
-    return table.take(pa.array(order))
+    return table.take(numbers(order, pa.int64()))
 
 
 def _move_to_lost(t: TopicStats, lost: Counter[tuple[str, str]]) -> TopicStats:

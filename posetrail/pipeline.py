@@ -8,22 +8,24 @@ import logging
 import os
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from correct import CorrectConfig, CorrectResult, correct_log
-from correct import schema as out
-from correct.schema import Provenance, Status
-from ingest.mapping import LogMapping
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
 
 from . import __version__
-from .controllers import ROBOT_PROGRAMS_DATASET, ProgramFiles, merge_programs
 from .store import KIND_RUN, open_store, safe_name
+
+if TYPE_CHECKING:  # correct and controllers are imported by process_log, when it runs:
+    # `posetrail ingest` (ingest_only) needs neither the solvers nor the controllers.
+    from correct import CorrectConfig, CorrectResult
+    from ingest.mapping import LogMapping
+
+    from .controllers import ProgramFiles
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +64,8 @@ class LogOutcome:
 
 
 def _status_counts(parts: pa.Table) -> dict[str, int]:
+    from correct.schema import Status
+
     counts = {s.value: 0 for s in Status}
     for value in parts.column("status").to_pylist():
         counts[value] = counts.get(value, 0) + 1
@@ -74,7 +78,6 @@ SEGMENT_ROWS = 500_000
 # Executed samples per part kept for the recording (the full path stays in Parquet).
 DISPLAY_POINTS_PER_PART = 300
 _DISPLAY_COLUMNS = ("part_id", "part_seq", "log_time_ns", "x_mm", "y_mm", "z_mm", "deviation_mm")
-_DISPLAY_SCHEMA = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
 
 
 def _shift_seq(table: pa.Table, offset: int) -> pa.Table:
@@ -118,6 +121,7 @@ def process_log(
     extra_programs: pa.Table | ProgramFiles | None = None,
     segment_rows: int | None = SEGMENT_ROWS,
     mapping: LogMapping | None = None,
+    source_sha256: str | None = None,
 ) -> LogOutcome:
     """Ingest, correct and store one log as one commit; its recording goes with it.
 
@@ -132,9 +136,17 @@ def process_log(
     written at once, so memory holds one segment plus the per-part tables, whatever the
     log's length. ``segment_rows=None`` reads the log whole. ``mapping`` maps a cell's
     own channels, TF frames and nominal geometry (``[frames]``, ``[[channels]]``,
-    ``[programs.*]`` of the configuration file).
+    ``[programs.*]`` of the configuration file). ``source_sha256`` is the digest of
+    ``source`` when the caller has it (a batch hashes every log first): not read twice.
     """
-    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping)
+    from correct import CorrectResult, correct_log
+    from correct import schema as out
+    from correct.schema import Provenance
+
+    from .controllers import ROBOT_PROGRAMS_DATASET, merge_programs
+
+    display_schema = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
+    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping, sha256=source_sha256)
     sha = reader.sha256
     chash = config_hash(config)
     name = source_file if source_file is not None else str(source)
@@ -186,7 +198,7 @@ def process_log(
             parts=_concat(kept["parts"], out.PARTS),
             features=_concat(kept["features"], out.FEATURES),
             programs=_concat(kept["programs"], out.PROGRAMS),
-            path=_concat(display, _DISPLAY_SCHEMA) if recording else out.PATH.empty_table(),
+            path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
             warnings=tuple(warnings),
         )
         for dataset in ("parts", "features", "programs"):

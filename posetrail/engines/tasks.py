@@ -140,6 +140,7 @@ def process_one(task: Task) -> LogSummary:
                 source_file=task.name,
                 run_key=task.run_key,
                 skip_if_current=not task.force,
+                source_sha256=sha,
                 **task.options,
             )
     except UnreadableLogError as exc:  # name the input as given, not a temporary copy
