@@ -24,6 +24,7 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
+from .cdr_flat import flat_decoder
 from .cdr_tf import decode_tf_columnar
 from .columnar import Part, cdr_joint_state, cdr_pose_stamped
 from .jsonscan import json_decoder
@@ -332,7 +333,8 @@ def _fast_decoder(
 ) -> _Fast | None:
     """The columnar decoder for a channel, if its role and encoding have one."""
     if message_encoding == wk.ENCODING_CDR:
-        return {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state}.get(role)
+        high_rate = {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state}
+        return high_rate.get(role) or flat_decoder(role, schema_name, schema_data)
     if message_encoding == wk.ENCODING_JSON:
         return json_decoder(role)
     if message_encoding == wk.ENCODING_PROTOBUF:

@@ -216,5 +216,11 @@ def test_simulated_log_counts_slow_path(tmp_path: Path, encoding: str) -> None:
     assert by_role[wk.Role.TCP_POSE].messages_slow_path == 0
     joints = by_role[wk.Role.JOINT_STATE]
     assert joints.messages_slow_path == (0 if encoding == "ros2" else joints.messages_read)
-    for role in (wk.Role.PART_EVENT, wk.Role.FEATURE, wk.Role.PROGRAM):  # low rate
-        assert by_role[role].messages_slow_path == by_role[role].messages_read > 0
+    # Low rate, one by one: programs always, events and features but in ROS 2 CDR
+    # (posetrail's own flat messages, tests/ingest/test_cdr_flat.py).
+    for role in (wk.Role.PART_EVENT, wk.Role.FEATURE, wk.Role.PROGRAM):
+        slow = (
+            0 if encoding == "ros2" and role is not wk.Role.PROGRAM else by_role[role].messages_read
+        )
+        assert by_role[role].messages_slow_path == slow
+        assert by_role[role].messages_read > 0

@@ -1,0 +1,167 @@
+"""Columnar CDR for posetrail's own flat messages: ``PartEvent`` and ``FeatureMeasurement``.
+
+Both are a stamp followed by a fixed sequence of strings and float64s, so every field of
+every message in a piece is located by one cursor per message that advances field by
+field (a string: align 4, uint32 length L with its NUL, L bytes; a float64: align 8),
+all messages at once with numpy. Only messages that decode cleanly and pass every check
+of the per-message decoder take this path; anything else (a bad length, an event that is
+neither start nor end, an empty part id, a non-finite value) is marked irregular and
+goes through the per-message decoder, which gives its row or its reason. A schema whose
+definition differs from posetrail's own (a cell's message of the same name) is never
+read here.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+import pyarrow as pa
+
+from . import wellknown as wk
+from .columnar import (
+    F64,
+    I64,
+    NS,
+    U8,
+    Irregular,
+    Mask,
+    Part,
+    Piece,
+    align,
+    arrow,
+    cdr_le,
+    f64,
+    gather,
+    repeat_str,
+    strings,
+    u32,
+)
+from .schema import SCHEMAS, Role
+
+_STR, _F64 = "s", "d"
+# Field kinds after the stamp, in wire order.
+_PART_EVENT = (_STR,) * 5  # part_id, job_id, program_id, fixture_id, event
+_FEATURE = (_STR, _STR, *(_F64,) * 7, _STR)  # part, feature, nominal, measured, sigma, sensor
+
+
+def _normal(text: str) -> tuple[str, ...]:
+    """A .msg definition as its significant lines (comments and blanks dropped)."""
+    lines = (re.sub(r"#.*", "", line).strip() for line in text.splitlines())
+    return tuple(" ".join(line.split()) for line in lines if line)
+
+
+_OWN = {name: _normal(wk.ROS2_MSGDEFS[name]) for name in wk.ROS2_MSGDEFS}
+
+
+def _walk(piece: Piece, kinds: tuple[str, ...]) -> tuple[Mask, list[tuple[I64, I64]], list[F64]]:
+    """Per message: readable (mask); the (starts, lengths) of each string field and the
+    values of each float64 field, in wire order (zero where not readable)."""
+    buf, starts, lengths, _ = piece
+    if buf.size < 16:
+        raise Irregular("buffer too short to gather from")
+    ok = cdr_le(buf, starts, lengths) & (lengths >= 12)
+    s = np.where(ok, starts, 0)
+    end = s + np.where(ok, lengths, 0)
+    o = s + 12  # after the encapsulation header and the stamp
+    texts: list[tuple[I64, I64]] = []
+    values: list[F64] = []
+    for kind in kinds:
+        if kind == _STR:
+            o = s + align(o - s, 4)
+            ok &= o + 4 <= end
+            n = np.where(ok, u32(buf, np.where(ok, o, 0)), 0)
+            # L = 0 (no NUL) is legal for mcap_ros2, unusual for writers: per message.
+            ok &= (n >= 1) & (o + 4 + n <= end)
+            texts.append((o + 4, np.where(ok, n - 1, 0)))
+            o = np.where(ok, o + 4 + n, o)
+        else:
+            o = s + align(o - s, 8)
+            ok &= o + 8 <= end
+            values.append(np.where(ok, f64(buf, np.where(ok, o, 0)), 0.0))
+            o = o + 8
+    return ok, texts, values
+
+
+def _equals(buf: U8, at: I64, n: I64, literal: bytes) -> Mask:
+    """Strings ``buf[at : at + n]`` equal to ``literal``."""
+    got = gather(buf, np.where(n == len(literal), at, 0), len(literal))
+    same: Mask = (n == len(literal)) & (got == np.frombuffer(literal, np.uint8)).all(axis=1)
+    return same
+
+
+def _stamp(buf: U8, starts: I64) -> I64:
+    head = gather(buf, starts + 4, 8).view("<u4").reshape(-1, 2)
+    return head[:, 0].view(np.int32).astype(np.int64) * NS + head[:, 1].astype(np.int64)
+
+
+def _part(role: Role, piece: Piece, ok: Mask, cols: list[pa.Array], topic: str) -> Part:
+    buf, starts, _, log_times = piece
+    idx = np.flatnonzero(ok)
+    head = [arrow(log_times[idx]), arrow(_stamp(buf, starts[idx]))]
+    table = pa.Table.from_arrays([*head, *cols, repeat_str(topic, idx.size)], schema=SCHEMAS[role])
+    return Part(table, idx, Counter(), ~ok)
+
+
+def _text(buf: U8, field: tuple[I64, I64], idx: I64) -> pa.Array:
+    at, n = field
+    return strings(buf, at[idx], n[idx])
+
+
+def cdr_part_event(piece: Piece, topic: str) -> Part:
+    """``posetrail_msgs/msg/PartEvent``: stamp, part_id, job_id, program_id, fixture_id,
+    event."""
+    buf = piece[0]
+    ok, texts, _ = _walk(piece, _PART_EVENT)
+    ok &= texts[0][1] > 0  # an empty part_id is lost, with its reason, one by one
+    ev_at, ev_n = texts[4]
+    start = _equals(buf, ev_at, ev_n, wk.EVENT_START.encode())
+    ok &= start | _equals(buf, ev_at, ev_n, wk.EVENT_END.encode())
+    idx = np.flatnonzero(ok)
+    return _part(Role.PART_EVENT, piece, ok, [_text(buf, f, idx) for f in texts], topic)
+
+
+def cdr_feature(piece: Piece, topic: str) -> Part:
+    """``posetrail_msgs/msg/FeatureMeasurement``: stamp, part_id, feature_id, nominal and
+    measured points, sigma_mm, sensor_id (a point feature: null normal)."""
+    buf = piece[0]
+    ok, texts, values = _walk(piece, _FEATURE)
+    ok &= texts[0][1] > 0
+    xyz, sigma = np.stack(values[:6]), values[6]
+    ok &= np.isfinite(xyz).all(axis=0) & np.isfinite(sigma) & (sigma >= 0)
+    idx = np.flatnonzero(ok)
+    no_normal = arrow(np.zeros(idx.size), np.ones(idx.size, dtype=bool))
+    cols = [
+        _text(buf, texts[0], idx),
+        _text(buf, texts[1], idx),
+        *(arrow(np.ascontiguousarray(v[idx])) for v in xyz),
+        arrow(np.ascontiguousarray(sigma[idx])),
+        no_normal,
+        no_normal,
+        no_normal,
+        _text(buf, texts[2], idx),
+    ]
+    return _part(Role.FEATURE, piece, ok, cols, topic)
+
+
+_DECODERS: dict[tuple[Role, str], Callable[[Piece, str], Part]] = {
+    (Role.PART_EVENT, "posetrail_msgs/msg/PartEvent"): cdr_part_event,
+    (Role.FEATURE, "posetrail_msgs/msg/FeatureMeasurement"): cdr_feature,
+}
+
+
+def flat_decoder(
+    role: Role, schema_name: str, schema_data: bytes
+) -> Callable[[Piece, str], Part] | None:
+    """The columnar decoder for posetrail's own flat message, if the channel's schema is
+    exactly its definition (comments and spacing aside)."""
+    fast = _DECODERS.get((role, schema_name))
+    if fast is None:
+        return None
+    try:
+        text = schema_data.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+    return fast if _normal(text) == _OWN[schema_name] else None
