@@ -25,8 +25,9 @@ from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
 from .cdr_flat import flat_decoder
+from .cdr_joints import cdr_joint_state_by_layout
 from .cdr_tf import decode_tf_columnar
-from .columnar import Part, cdr_joint_state, cdr_pose_stamped
+from .columnar import Part, cdr_pose_stamped
 from .jsonscan import json_decoder
 from .protoscan import protobuf_decoder
 from .schema import SCHEMAS, Role
@@ -333,7 +334,7 @@ def _fast_decoder(
 ) -> _Fast | None:
     """The columnar decoder for a channel, if its role and encoding have one."""
     if message_encoding == wk.ENCODING_CDR:
-        high_rate = {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state}
+        high_rate = {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state_by_layout}
         return high_rate.get(role) or flat_decoder(role, schema_name, schema_data)
     if message_encoding == wk.ENCODING_JSON:
         return json_decoder(role)

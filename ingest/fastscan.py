@@ -149,7 +149,7 @@ def gather_rows(buf: U8, starts: I64, width: int) -> U8:
     """``buf[starts[i] : starts[i] + width]`` for every i, as an (n, width) array.
 
     Records of one channel in a chunk usually sit at a constant stride: then this is a
-    strided view and one contiguous copy, instead of an (n, width) index gather.
+    strided view and one contiguous copy; otherwise one row copy per start.
     """
     n = starts.size
     if n == 0:
@@ -162,6 +162,11 @@ def gather_rows(buf: U8, starts: I64, width: int) -> U8:
                 buf[int(starts[0]) :], shape=(n, width), strides=(stride, 1), writeable=False
             )
             return np.ascontiguousarray(view)
+    if width <= buf.size:
+        # Fancy indexing of a sliding-window view copies whole rows (out-of-range starts
+        # raise IndexError): 10-40× an (n, width) element index.
+        rows: U8 = np.lib.stride_tricks.sliding_window_view(buf, width)[starts]
+        return rows
     gathered: U8 = buf[starts[:, None] + np.arange(width)]
     return gathered
 
@@ -172,7 +177,7 @@ def indexed_messages(data: bytes, offsets: I64) -> tuple[I64, I64, I64, I64] | N
     buf = np.frombuffer(data, dtype=_U8)
     size = buf.size
     if offsets.size == 0:
-        return (np.empty(0, np.int64),) * 4  # type: ignore[return-value]
+        return (np.empty(0, np.int64),) * 4
     if offsets[0] < 0 or offsets[-1] + 31 > size or np.any(np.diff(offsets) <= 0):
         return None
     if not np.all(buf[offsets] == OP_MESSAGE):
