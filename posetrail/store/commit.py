@@ -443,6 +443,30 @@ def _owner_is_dead(lock_file: Path) -> bool:
     return True
 
 
+def _dictionary_columns(schema: pa.Schema) -> list[str]:
+    """The columns worth a dictionary: strings (frame ids, topics, part ids repeat)."""
+    return [
+        f.name
+        for f in schema
+        if pa.types.is_string(f.type)
+        or pa.types.is_large_string(f.type)
+        or pa.types.is_dictionary(f.type)
+    ]
+
+
+def _write_parquet(table: pa.Table, path: str, fs: pafs.FileSystem) -> None:
+    """One Parquet file, zstd (Arrow's default level), dictionary pages for the string
+    columns only: numbers (poses, times) rarely repeat, and trying a dictionary on each
+    float column before falling back to plain pages was a quarter of the write time."""
+    pq.write_table(
+        table,
+        path,
+        filesystem=fs,
+        compression="zstd",
+        use_dictionary=_dictionary_columns(table.schema),
+    )
+
+
 class Transaction:
     """The files of one log on their way into the store (see the module docstring)."""
 
@@ -491,9 +515,7 @@ class Transaction:
                 continue  # later pieces add files only where they have rows
             target = f"{self.staging}/{rel}"
             self.store._mkdirs(target.rpartition("/")[0])
-            pq.write_table(
-                rows, self.store.path(target), filesystem=self.store.fs, compression="zstd"
-            )
+            _write_parquet(rows, self.store.path(target), self.store.fs)
             if self.store.local:
                 _fsync_file(self.store.local_path(target))
             self.files.setdefault(dataset, []).append(rel)
