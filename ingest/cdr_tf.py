@@ -43,13 +43,15 @@ _NS: Final = 1_000_000_000
 _UNIT_TOL: Final = 1e-3
 
 
+Link = tuple[str, str]
+
+
 class _Layout(NamedTuple):
     size: int  # payload bytes
     stamp_at: tuple[int, ...]  # payload offsets of each transform's sec
     values_at: tuple[int, ...]  # payload offsets of each transform's 7 doubles
     check: tuple[tuple[int, bytes], ...]  # (offset, bytes) that must match: counts, names
-    parents: tuple[str, ...]
-    children: tuple[str, ...]
+    links: tuple[Link, ...]  # (parent, child) of each transform
 
 
 def _align(pos: int, k: int) -> int:
@@ -90,7 +92,11 @@ def _layout(payload: bytes) -> _Layout | None:
     except (struct.error, UnicodeDecodeError):
         return None
     return _Layout(
-        len(payload), tuple(stamps), tuple(values), tuple(check), tuple(parents), tuple(children)
+        len(payload),
+        tuple(stamps),
+        tuple(values),
+        tuple(check),
+        tuple(zip(parents, children, strict=True)),
     )
 
 
@@ -109,15 +115,16 @@ class TfBatch(NamedTuple):
     order: I64  # a global message order key of each row (for message-order output)
     log_time: I64
     stamp: I64
-    parent: pa.Array
-    child: pa.Array
+    link: npt.NDArray[np.int32]  # code of each row's (parent, child) in ``links``
     values: F64  # (rows, 7): x y z (m), qx qy qz qw
 
 
 Piece = tuple[U8, I64, I64, I64]
 
 
-def _decode_layout(rows: U8, log_times: I64, idx: I64, layout: _Layout, base: int) -> TfBatch:
+def _decode_layout(
+    rows: U8, log_times: I64, idx: I64, layout: _Layout, base: int, links: dict[Link, int]
+) -> TfBatch:
     """Stamps and doubles of messages that fit ``layout``, from their bytes ``rows``."""
     m, k = idx.size, len(layout.stamp_at)
     stamp = np.empty((m, k), np.int64)
@@ -127,20 +134,17 @@ def _decode_layout(rows: U8, log_times: I64, idx: I64, layout: _Layout, base: in
         head = np.ascontiguousarray(rows[:, s : s + 8]).view("<u4")
         stamp[:, j] = head[:, 0].view(np.int32).astype(np.int64) * _NS + head[:, 1]
         values[:, j] = np.ascontiguousarray(rows[:, v : v + 56]).view("<f8")
-    which = pa.array(np.tile(np.arange(k, dtype=np.int32), m))
-    names_p = pa.array(list(layout.parents), pa.string())
-    names_c = pa.array(list(layout.children), pa.string())
+    codes = np.array([links.setdefault(pc_, len(links)) for pc_ in layout.links], np.int32)
     return TfBatch(
         np.repeat(idx + base, k),
         np.repeat(log_times[idx], k),
         stamp.ravel(),
-        pa.DictionaryArray.from_arrays(which, names_p).cast(pa.string()),
-        pa.DictionaryArray.from_arrays(which, names_c).cast(pa.string()),
+        np.tile(codes, m),
         values.reshape(m * k, 7),
     )
 
 
-def _layouts(piece: Piece, base: int) -> tuple[list[TfBatch], I64]:
+def _layouts(piece: Piece, base: int, links: dict[Link, int]) -> tuple[list[TfBatch], I64]:
     buf, starts, lengths, log_times = piece
     left = np.arange(starts.size, dtype=np.int64)
     odd: list[int] = []  # messages no layout describes: the per-message decoder's
@@ -158,7 +162,7 @@ def _layouts(piece: Piece, base: int) -> tuple[list[TfBatch], I64]:
         rows = gather_rows(buf, starts[same], layout.size)  # one gather per layout
         fits = _matches(rows, layout)
         hit = same[fits]
-        batches.append(_decode_layout(rows[fits], log_times, hit, layout, base))
+        batches.append(_decode_layout(rows[fits], log_times, hit, layout, base, links))
         left = np.setdiff1d(left, hit, assume_unique=True)
     return batches, np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
 
@@ -173,8 +177,9 @@ def decode_tf_columnar(
     batches: list[TfBatch] = []
     rest: list[Piece] = []
     base = 0
+    links: dict[Link, int] = {}  # every (parent, child) of the call, coded once
     for piece in pieces:
-        got, left = _layouts(piece, base)
+        got, left = _layouts(piece, base, links)
         batches.extend(got)
         if left.size:
             buf, starts, lengths, log_times = piece
@@ -188,8 +193,7 @@ def decode_tf_columnar(
     log_t = np.concatenate([b.log_time for b in batches])
     stamp = np.concatenate([b.stamp for b in batches])
     v = np.concatenate([b.values for b in batches])
-    parent = pa.concat_arrays([b.parent for b in batches])
-    child = pa.concat_arrays([b.child for b in batches])
+    link = np.concatenate([b.link for b in batches])
     pos = v[:, :3] * wk.MM_PER_M
     q = v[:, 3:7]
     norm = np.sqrt((q * q).sum(axis=1))
@@ -212,17 +216,20 @@ def decode_tf_columnar(
             q[keep],
             norm[keep],
         )
-        parent, child = parent.filter(pa.array(keep)), child.filter(pa.array(keep))
+        link = link[keep]
     q = q / norm[:, None]
     sort = np.argsort(order, kind="stable")
-    take = pa.array(sort)
     k = sort.size
+    names = list(links)
+    code = pa.array(link[sort])
+    parent = pa.DictionaryArray.from_arrays(code, pa.array([n[0] for n in names]))
+    child = pa.DictionaryArray.from_arrays(code, pa.array([n[1] for n in names]))
     table = pa.table(
         {
             "log_time_ns": log_t[sort],
             "stamp_ns": stamp[sort],
-            "parent_frame": parent.take(take),
-            "child_frame": child.take(take),
+            "parent_frame": parent.cast(pa.string()),
+            "child_frame": child.cast(pa.string()),
             "x_mm": pos[sort, 0],
             "y_mm": pos[sort, 1],
             "z_mm": pos[sort, 2],

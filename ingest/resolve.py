@@ -14,9 +14,9 @@ A mapped message alone does not say everything a canonical row needs. Once per s
   ``base``, child the part's fixture id), which ``correct`` reads as any calibration.
 
 The TF tree of a segment is built from the static links seen so far, the last sample of
-every dynamic link before the segment (so interpolation crosses the cut) and the rows
-already read past the cut. Everything per row is an Arrow or numpy operation; Python
-loops run per fixture and per distinct reason only.
+every dynamic link before the segment (``TfTree.tail``, so interpolation crosses the
+cut) and the rows already read past the cut. Everything per row is an Arrow or numpy
+operation; Python loops run per fixture and per distinct reason only.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from . import wellknown as wk
 from .errors import TfError
 from .mapping import Frames, LogMapping
 from .schema import SCHEMAS, Role
-from .tf import STATIC_TOPIC_SUFFIX, TfTree
+from .tf import TfTree
 
 __all__ = ["Resolver"]
 
@@ -116,8 +116,7 @@ class Resolver:
 
     mapping: LogMapping
     problems: list[str] = field(default_factory=list)
-    _static: pa.Table | None = None
-    _carry: pa.Table | None = None
+    _tail: pa.Table | None = None  # TfTree.tail of the segments so far
     _part_index: dict[str, int] = field(default_factory=dict)
     _part_programs: list[str] = field(default_factory=list)
     _said: set[str] = field(default_factory=set)
@@ -151,7 +150,7 @@ class Resolver:
         starts = self._starts(events)
         in_world = bool(mapped.num_rows) and bool(np.any(_np(mapped, "in_world")))
         if self.mapping.frames is not None or in_world:
-            tree = self._tree(out[Role.TRANSFORM], ahead_tf)
+            tree = self._tree(out[Role.TRANSFORM], ahead_tf, cut)
             starts = self._fixtures(tree, starts)
             if self.mapping.frames is not None:
                 out[Role.TRANSFORM] = _calibration_rows(starts)
@@ -191,27 +190,14 @@ class Resolver:
         )
 
     # ------------------------------------------------------------------ the TF tree
-    def _tree(self, tf: pa.Table, ahead: pa.Table | None) -> TfTree:
-        pieces = [t for t in (self._static, self._carry, tf, ahead) if t is not None]
+    def _tree(self, tf: pa.Table, ahead: pa.Table | None, cut: int | None) -> TfTree:
+        """This segment's tree: what earlier segments left (static links, the last sample
+        of each dynamic link), its own rows and those already read past the cut."""
+        pieces = [x for x in (self._tail, tf, ahead) if x is not None and x.num_rows]
         rows = pa.concat_tables(pieces) if pieces else SCHEMAS[Role.TRANSFORM].empty_table()
-        if tf.num_rows:
-            is_static = pc.ends_with(tf.column("topic"), STATIC_TOPIC_SUFFIX)
-            new = tf.filter(is_static)
-            if new.num_rows:
-                self._static = (
-                    new if self._static is None else pa.concat_tables([self._static, new])
-                )
-            dynamic = tf.filter(pc.invert(is_static))
-            if dynamic.num_rows:
-                key = pc.binary_join_element_wise(
-                    dynamic.column("parent_frame"), dynamic.column("child_frame"), _SEP
-                )
-                codes = np.asarray(pc.dictionary_encode(key).combine_chunks().indices)
-                order = np.argsort(_np(dynamic, "log_time_ns"), kind="stable")
-                last = np.zeros(int(codes.max()) + 1, np.int64)
-                last[codes[order]] = order  # the latest row of every link wins
-                self._carry = dynamic.take(pa.array(last))
-        return TfTree.from_table(rows)
+        tree = TfTree.from_table(rows)
+        self._tail = tree.tail(cut)
+        return tree
 
     def _lookup(self, tree: TfTree, target: str, t_ns: I64) -> tuple[Bool, F64, F64] | None:
         try:

@@ -49,6 +49,7 @@ from ingest.errors import (
     FrameCycleError,
     FrameNotConnectedError,
 )
+from ingest.schema import TRANSFORMS as TRANSFORMS_SCHEMA
 
 __all__ = [
     "STATIC_TOPIC_SUFFIX",
@@ -318,6 +319,37 @@ class TfTree:
             return Samples(t, poses.xyz_mm, poses.quat_wxyz)
         ok = poses.valid
         return Samples(t[ok], poses.xyz_mm[ok], poses.quat_wxyz[ok])
+
+    def tail(self, before_ns: int | None = None) -> pa.Table:
+        """What a later stretch of the same log needs from this one, as TRANSFORMS rows:
+        every static link's value (on a ``tf_static`` topic, so it stays static) and the
+        last sample before ``before_ns`` of every dynamic link (all samples when None), so
+        that interpolation reaches across a cut between two stretches."""
+        rows: dict[str, list[object]] = {c: [] for c in _COLUMNS}
+        for (parent, child), link in self._links.items():
+            d = self._data[(parent, child)]
+            if link.kind is LinkKind.STATIC:
+                # Static by its topic stays so; static for being published once here may
+                # be a slow dynamic link: a plain topic lets later samples say which.
+                i = 0
+                topic = "/" + STATIC_TOPIC_SUFFIX if link.published > 1 else "/tf"
+            else:
+                n = (
+                    d.times.size
+                    if before_ns is None
+                    else int(np.searchsorted(d.times, before_ns, side="left"))
+                )
+                if n == 0:
+                    continue
+                i, topic = n - 1, "/tf"
+            rows["log_time_ns"].append(int(d.times[i]))
+            rows["parent_frame"].append(parent)
+            rows["child_frame"].append(child)
+            for j, c in enumerate(_VALUES):
+                rows[c].append(float(d.v[j, i]))
+            rows["topic"].append(topic)
+        rows["stamp_ns"] = list(rows["log_time_ns"])
+        return pa.table(rows, schema=TRANSFORMS_SCHEMA)
 
     def static_pose(self, world: str, target: str) -> Pose:
         """The constant ``T_world_target`` of an all-static chain (e.g. ``T_W_O``)."""

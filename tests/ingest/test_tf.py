@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pytest
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -440,3 +441,48 @@ def test_cycles_and_bad_inputs_raise() -> None:
         tree.lookup("root", "x", np.array([1.5]))
     with pytest.raises(ValueError, match="lacks column"):
         TfTree.from_table(pa.table({"log_time_ns": [1]}))
+
+
+def test_tail_carries_a_stretch_of_the_log_into_the_next() -> None:
+    """The tail before a cut, plus the rows after it, looks up what the whole log does."""
+    rng = np.random.default_rng(3)
+    n = 200
+    t = np.arange(n, dtype=np.int64) * 4_000_000
+    rows = []
+    for i in range(n):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        rows.append(("base", "arm", int(t[i]), rng.normal(size=3) * 100, q, "/tf"))
+        if i % 50 == 0:  # a slow link: once in the first stretch, later again
+            rows.append(("map", "odom", int(t[i]), rng.normal(size=3), [1.0, 0, 0, 0], "/tf"))
+    rows.append(("arm", "tool", 0, [0.0, 0.0, 100.0], [1.0, 0, 0, 0], "/tf_static"))
+    table = pa.table(
+        {
+            "log_time_ns": [r[2] for r in rows],
+            "stamp_ns": [r[2] for r in rows],
+            "parent_frame": [r[0] for r in rows],
+            "child_frame": [r[1] for r in rows],
+            "x_mm": [float(r[3][0]) for r in rows],
+            "y_mm": [float(r[3][1]) for r in rows],
+            "z_mm": [float(r[3][2]) for r in rows],
+            "qw": [float(r[4][0]) for r in rows],
+            "qx": [float(r[4][1]) for r in rows],
+            "qy": [float(r[4][2]) for r in rows],
+            "qz": [float(r[4][3]) for r in rows],
+            "topic": [r[5] for r in rows],
+        },
+        schema=TRANSFORMS,
+    )
+    cut = int(t[30])
+    whole = TfTree.from_table(table)
+    first = TfTree.from_table(table.filter(pc.less(table.column("log_time_ns"), cut)))
+    rest = table.filter(pc.greater_equal(table.column("log_time_ns"), cut))
+    second = TfTree.from_table(pa.concat_tables([first.tail(cut), rest]))
+    q = t[(t >= t[29]) & (t < t[-1])] + 1_000_000
+    a, b = whole.lookup("base", "tool", q), second.lookup("base", "tool", q)
+    assert a.valid.all() and b.valid.all()
+    np.testing.assert_allclose(b.xyz_mm, a.xyz_mm, atol=1e-9)
+    np.testing.assert_allclose(b.quat_wxyz, a.quat_wxyz, atol=1e-12)
+    kinds = {(lk.parent, lk.child): lk.kind for lk in second.links}
+    assert kinds[("map", "odom")] is LinkKind.DYNAMIC  # seen once before the cut only
+    assert kinds[("arm", "tool")] is LinkKind.STATIC
