@@ -15,6 +15,7 @@ from correct.solvers import (
     robust,
     two_point,
 )
+from correct.solvers.surface import lsq_surface, robust_surface
 
 __all__ = [
     "ConfigError",
@@ -35,7 +36,9 @@ __all__ = [
     "lsq6",
     "lsq6_robust",
     "lsq_constrained",
+    "lsq_surface",
     "path_deviation",
     "robust",
+    "robust_surface",
     "two_point",
 ]
