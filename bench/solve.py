@@ -237,14 +237,29 @@ benchmark, whose samples fall on random segments.
 Timings vary by ±30 % between runs on this shared 2-core machine.
 
 The mixed point / surface solver (`correct.solvers.surface.lsq_surface`; "s" surface
-points, "p" point features): per 8,192-part chunk the statistics of the features, the
-normal equations at the identity (which also decide the solved parameters), two to
-three Gauss-Newton steps, each one evaluation of the 6×6 normal equations in the body
-frame (closed-form moments for point features, one fused sum per entry for surface
-points) and an unrolled batched Cholesky; then the covariance and the condition number
-(power iteration on the centred, scaled block and its inverse). Each evaluation of the
-normal equations costs about as much as a whole lsq6 solve; the rest is the condition
-estimate, the identification and the residuals."""
+points, "p" point features): per 8,192-part chunk the statistics of the features (the
+point moments only where the chunk has point features), the normal equations at the
+identity (R = I, no products; they also decide the solved parameters), two to three
+Gauss-Newton steps, each one evaluation of the 6×6 normal equations in the body frame
+(closed-form moments for point features, one fused sum per entry for surface points)
+turned to the parameters by stacked 3×3 plane products
+(`correct/solvers/surface_linalg.py`), and an unrolled batched Cholesky by columns
+whose last factor also gives the covariance; then the condition number (power
+iteration on the centred, scaled block and its inverse). Every number is that of
+commit d404048 bit for bit (same iterates, same stopping rule; checked on all patterns,
+masks, locks, dofs and unknown sigmas). Old (d404048) against new, interleaved in one
+process, best of 3 × 3 (lsq6 747,319 parts/s there): 3-2-1 153,616 → 157,659, 2+1+1
+188,575 → 236,426, 1d 291,734 → 345,977, mixed 110,278 → 124,123, robust 73,195 →
+88,439 parts/s. 3-2-1 stays at about a fifth of lsq6, the 300k target missed: four
+evaluations of the normal equations per chunk (identity + three steps; the fourth
+step, ~3e-13, certifies the third iterate, whose normal matrix gives the sigmas — a
+closer start or per-part stopping would move that point by up to the 1e-6 stopping
+step, and the sigmas with it), each about twenty passes over the (3, k, n) feature
+arrays (1.2 MB per 8,192-part chunk, beyond the L2 cache) and 21 fused sums, about 30 %
+of the time; the rest is spread over the statistics, the identification, four
+Cholesky factors, the centring congruences and ten 6×6 power-iteration products of the
+condition estimate, and the residuals, none above 10 %: the time is memory traffic of
+whole-chunk temporaries, which fewer numpy calls alone do not reduce."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

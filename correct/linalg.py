@@ -355,3 +355,33 @@ def cholesky_inverse(low: F64) -> F64:
                 acc += inv_l[k, i] * inv_l[k, j]
             out[i, j] = out[j, i] = acc
     return out
+
+
+def cholesky_planes_stacked(h: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
+    """:func:`cholesky_planes` by columns: each column below the diagonal is one stacked
+    update per earlier column (the same operations in the same order, the same numbers,
+    about half the numpy calls)."""
+    p, _, n = h.shape
+    low = np.zeros_like(h)
+    if p == 0:
+        return low, np.zeros(n, dtype=bool)
+    scale = h[0, 0].copy()
+    for i in range(1, p):
+        np.maximum(scale, h[i, i], out=scale)
+    singular = ~(scale > 0.0)
+    limit = rtol * scale
+    for j in range(p):
+        d = h[j, j].copy()
+        for k in range(j):
+            d -= low[j, k] * low[j, k]
+        bad = ~(d > limit)
+        singular |= bad
+        ljj = np.sqrt(np.where(bad, 1.0, d))
+        low[j, j] = ljj
+        if j + 1 < p:
+            acc = h[j + 1 :, j].copy()
+            for k in range(j):
+                acc -= low[j + 1 :, k] * low[j, k]
+            acc *= 1.0 / ljj
+            low[j + 1 :, j] = acc
+    return low, singular

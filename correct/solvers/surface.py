@@ -50,7 +50,8 @@ import numpy as np
 import numpy.typing as npt
 
 from correct.errors import InputShapeError
-from correct.linalg import cholesky_inverse, cholesky_planes, cholesky_solve
+from correct.linalg import cholesky_inverse, cholesky_solve
+from correct.linalg import cholesky_planes_stacked as cholesky_planes
 from correct.schema import Method
 from correct.solvers.fit import (
     _SIGMA_FLOOR_MM,
@@ -66,17 +67,21 @@ from correct.solvers.fit import (
     _flag,
     _in_chunks,
     _locked,
-    _matmul,
-    _matvec,
     _no_reasons,
     _quat_planes,
-    _rot_planes,
     _sigma_known,
     _weights,
     free_params,
 )
 from correct.solvers.lsq import lsq6
-from correct.solvers.uncertainty import _body_axes
+from correct.solvers.surface_linalg import (
+    centring,
+    congruent,
+    congruent_inverse,
+    mm,
+    mm_t,
+    rot_axes,
+)
 
 __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "surface_mask"]
 
@@ -102,7 +107,14 @@ def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[
     nn = np.asarray(normal, dtype=np.float64)
     if nn.shape != (n, k, 3):
         raise InputShapeError("normal", f"shape {(n, k, 3)} (NaN for point features)", nn.shape)
-    surf = np.all(np.isfinite(nn), axis=-1)
+    x, y, z = nn[..., 0], nn[..., 1], nn[..., 2]
+    surf = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    if surf.all():  # the same numbers as the general case, without the masking
+        length = np.sqrt(x * x + y * y + z * z)
+        if np.any(~(length > _NORMAL_MIN)):
+            raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
+        out: F64 = nn / length[..., None]
+        return out, surf
     length = np.linalg.norm(np.where(surf[..., None], nn, 0.0), axis=-1)
     if np.any(surf & ~(length > _NORMAL_MIN)):
         raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
@@ -148,17 +160,21 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
     wpt = np.where(surf_t, 0.0, w)
     ws = np.where(surf_t, w, 0.0)
     n = w.shape[1]
-    s1, m1 = np.empty((3, n)), np.empty((3, n))
-    s2, m2, n2 = np.empty((3, 3, n)), np.empty((3, 3, n)), np.empty((3, 3, n))
-    wpn = wpt * nt
+    any_point = bool(np.any(~surf_t & (w > 0.0)))
+    s1, m1 = np.zeros((3, n)), np.zeros((3, n))
+    s2, m2, n2 = np.zeros((3, 3, n)), np.zeros((3, 3, n)), np.zeros((3, 3, n))
     wsn = ws * nnt
     for i in range(3):
-        s1[i] = wpn[i].sum(axis=0)
-        m1[i] = _dot(wpt, mt[i])
+        if any_point:  # else every point sum is 0
+            wpn_i = wpt * nt[i]
+            s1[i] = wpn_i.sum(axis=0)
+            m1[i] = _dot(wpt, mt[i])
         for j in range(3):
-            m2[i, j] = _dot(wpn[i], mt[j])
+            if any_point:
+                m2[i, j] = _dot(wpn_i, mt[j])
             if j <= i:
-                s2[i, j] = s2[j, i] = _dot(wpn[i], nt[j])
+                if any_point:
+                    s2[i, j] = s2[j, i] = _dot(wpn_i, nt[j])
                 n2[i, j] = n2[j, i] = _dot(wsn[i], nnt[j])
     cp = -s2
     tr = s2[0, 0] + s2[1, 1] + s2[2, 2]
@@ -172,7 +188,7 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
         nn=nnt,
         surf=surf_t,
         any_surface=bool(np.any(surf_t & (w > 0.0))),
-        any_point=bool(np.any(~surf_t & (w > 0.0))),
+        any_point=any_point,
         wsum=w.sum(axis=0),
         wp=wpt.sum(axis=0),
         s1=s1,
@@ -185,72 +201,108 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
     )
 
 
-def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64]:
-    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``;
-    the Gauss-Newton step is ``H⁻¹ g``.
+def _normal_equations(
+    st: _Stats, angles: F64, t: F64, *, identity: bool = False
+) -> tuple[F64, F64]:
+    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``
+    (at the identity, ``angles = t = 0``, when ``identity``); the Gauss-Newton step is
+    ``H⁻¹ g``.
 
     In the body frame first (moment ``c = q × u`` and direction ``u`` of every equation,
     ``u`` fixed in ``{M}``), then to the parameters: ``ω = F dθ`` with the body axes
-    ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``).
+    ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``). Every 3×3 product is one stacked plane
+    product (:func:`~correct.solvers.surface_linalg.mm`); at the identity ``R = I`` and
+    ``F`` is a permutation, so the products are skipped (the same numbers).
     """
     n = angles.shape[1]
-    rot = _rot_planes(angles)
+    rot, axes = (None, None) if identity else rot_axes(angles)
     # Body-frame blocks: C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ; gradients gc, gu.
-    c_mat = st.cp.copy()  # points: Σ w (|p|² I - p pᵀ) (at the nominal: J's lever is p)
+    c_mat = np.zeros((3, 3, n))
     d_mat = np.zeros((3, 3, n))
     e_mat = np.zeros((3, 3, n))
     gc, gu = np.zeros((3, n)), np.zeros((3, n))
     if st.any_point:
+        c_mat = st.cp.copy()  # points: Σ w (|p|² I - p pᵀ) (at the nominal: J's lever is p)
         s1 = st.s1  # points: D = [Σ w p]×
         d_mat[0, 1], d_mat[0, 2], d_mat[1, 2] = -s1[2], s1[1], -s1[0]
         d_mat[1, 0], d_mat[2, 0], d_mat[2, 1] = s1[2], -s1[1], s1[0]
         for i in range(3):
             e_mat[i, i] = st.wp
         # Points: gc = Σ w p × q, gu = Σ w (q - p) with q = Rᵀ (m - t).
-        m2r = _matmul(st.m2, rot)
-        rt_t = np.stack([rot[0, i] * t[0] + rot[1, i] * t[1] + rot[2, i] * t[2]
-                         for i in range(3)])  # fmt: skip
+        if rot is None:
+            m2r, rt_t, rt_m1 = st.m2, np.zeros((3, n)), st.m1
+        else:
+            m2r = mm(st.m2, rot)
+            rt_t = rot[0] * t[0] + rot[1] * t[1] + rot[2] * t[2]
+            rt_m1 = rot[0] * st.m1[0] + rot[1] * st.m1[1] + rot[2] * st.m1[2]
         gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
         gc -= _cross(st.s1, rt_t)
-        rt_m1 = np.stack([rot[0, i] * st.m1[0] + rot[1, i] * st.m1[1] + rot[2, i] * st.m1[2]
-                          for i in range(3)])  # fmt: skip
         gu = rt_m1 - st.wp * rt_t - st.s1
     if st.any_surface:
-        d = [st.mt[i] - t[i] for i in range(3)]
-        q = [rot[0, i] * d[0] + rot[1, i] * d[1] + rot[2, i] * d[2] for i in range(3)]
-        nx, ny, nz = st.nn
-        r = (q[0] - st.nt[0]) * nx + (q[1] - st.nt[1]) * ny + (q[2] - st.nt[2]) * nz
-        c = (q[1] * nz - q[2] * ny, q[2] * nx - q[0] * nz, q[0] * ny - q[1] * nx)
-        wc = [st.ws * ci for ci in c]
-        wr = st.ws * r
-        for i in range(3):
-            for j in range(i + 1):
-                v = _dot(wc[i], c[j])
-                c_mat[i, j] += v
-                if i != j:
-                    c_mat[j, i] += v
-            for j in range(3):
-                d_mat[i, j] += _dot(wc[i], st.nn[j])
-            gc[i] += _dot(wc[i], r)
-            gu[i] += _dot(wr, st.nn[i])
+        _surface_blocks(st, rot, t, c_mat, d_mat, gc, gu)
         e_mat += st.n2
     # To the parameters: H_θθ = Fᵀ C F, H_θt = Fᵀ D Rᵀ, H_tt = R E Rᵀ; g_θ = Fᵀ gc, g_t = R gu.
-    axes = _body_axes(angles, (True, True, True))
     h = np.empty((6, 6, n))
-    cf = [_matvec(c_mat, f) for f in axes]
-    dr = _matmul(d_mat, _transpose(rot))
-    for a in range(3):
-        fa = axes[a]
-        for b in range(a + 1):
-            h[a, b] = h[b, a] = fa[0] * cf[b][0] + fa[1] * cf[b][1] + fa[2] * cf[b][2]
-        for j in range(3):
-            h[a, 3 + j] = h[3 + j, a] = fa[0] * dr[0, j] + fa[1] * dr[1, j] + fa[2] * dr[2, j]
-    h[3:, 3:] = _matmul(_matmul(rot, e_mat), _transpose(rot))
     g = np.empty((6, n))
+    if rot is None or axes is None:
+        perm = _IDENTITY_AXES  # f_A = x, f_C = z, f_B = y
+        h_aa = c_mat[perm][:, perm]
+        h_at = d_mat[perm]
+        h[3:, 3:] = e_mat
+        g[:3] = gc[perm]
+        g[3:] = gu
+    else:
+        h_aa = mm(axes, mm_t(c_mat, axes))
+        h_at = mm(axes, mm_t(d_mat, rot))
+        h[3:, 3:] = mm_t(mm(rot, e_mat), rot)
+        g[:3] = axes[:, 0] * gc[0] + axes[:, 1] * gc[1] + axes[:, 2] * gc[2]
+        g[3:] = rot[:, 0] * gu[0] + rot[:, 1] * gu[1] + rot[:, 2] * gu[2]
     for a in range(3):
-        g[a] = axes[a][0] * gc[0] + axes[a][1] * gc[1] + axes[a][2] * gc[2]
-    g[3:] = _matvec(rot, gu)
+        for b in range(a + 1):
+            h[a, b] = h[b, a] = h_aa[a, b]
+    h[:3, 3:] = h_at
+    h[3:, :3] = h_at.transpose(1, 0, 2)
     return h, g
+
+
+_IDENTITY_AXES = [0, 2, 1]
+
+
+def _surface_blocks(
+    st: _Stats, rot: F64 | None, t: F64, c_mat: F64, d_mat: F64, gc: F64, gu: F64
+) -> None:
+    """Add the surface points' body-frame blocks and gradients (in place)."""
+    if rot is None:
+        q = st.mt
+    else:
+        d = st.mt - t[:, None, :]
+        q = rot[0][:, None, :] * d[0]
+        q += rot[1][:, None, :] * d[1]
+        q += rot[2][:, None, :] * d[2]
+    e = q - st.nt
+    e *= st.nn
+    r = e[0] + e[1]
+    r += e[2]
+    nx, ny, nz = st.nn
+    c = np.empty_like(q)
+    np.multiply(q[1], nz, out=c[0])
+    c[0] -= q[2] * ny
+    np.multiply(q[2], nx, out=c[1])
+    c[1] -= q[0] * nz
+    np.multiply(q[0], ny, out=c[2])
+    c[2] -= q[1] * nx
+    wc = st.ws * c
+    wr = st.ws * r
+    for i in range(3):
+        for j in range(i + 1):
+            v = _dot(wc[i], c[j])
+            c_mat[i, j] += v
+            if i != j:
+                c_mat[j, i] += v
+        for j in range(3):
+            d_mat[i, j] += _dot(wc[i], st.nn[j])
+        gc[i] += _dot(wc[i], r)
+        gu[i] += _dot(wr, st.nn[i])
 
 
 def _dot(a: F64, b: F64) -> F64:
@@ -265,7 +317,10 @@ def _transpose(m: F64) -> F64:
 
 
 def _hold(h: F64, held: Bool) -> F64:
-    """``h`` with the held parameters' rows and columns replaced by the identity's."""
+    """``h`` with the held parameters' rows and columns replaced by the identity's (``h``
+    itself when nothing is held)."""
+    if not held.any():
+        return h
     out = h.copy()
     for i in np.flatnonzero(held.any(axis=1)).tolist():
         out[i] = np.where(held[i], 0.0, out[i])
@@ -284,59 +339,6 @@ def _scale(st: _Stats) -> tuple[F64, F64]:
     sq = 0.5 * sq + np.einsum("kn,ikn,ikn->n", st.ws, st.mt, st.mt)
     radius = np.sqrt(np.maximum(sq / safe - np.sum(centre * centre, axis=0), 0.0))
     return np.asarray(radius), centre
-
-
-def _centring(angles: F64, centre: F64, solved: Bool) -> list[list[F64]]:
-    """``k[j][a]``: with the solved translations taken at ``centre`` (``t' = t + R c``),
-    ``dt_j = dt'_j - Σ_a k[j][a] dθ_a``, ``k[j][a] = (R (f_a × c))_j`` (0 where ``t_j`` or
-    ``θ_a`` is held)."""
-    rot = _rot_planes(angles)
-    axes = _body_axes(angles, (True, True, True))
-    k = [_matvec(rot, _cross(f, centre)) for f in axes]
-    return [[np.where(solved[3 + j] & solved[a], k[a][j], 0.0) for a in range(3)]
-            for j in range(3)]  # fmt: skip
-
-
-def _inverse_shift(k: list[list[F64]]) -> list[list[F64]]:
-    return [[-v for v in row] for row in k]
-
-
-def _congruent(h: F64, k: list[list[F64]], scale: F64, *, transpose: bool = False) -> F64:
-    """``Tᵀ h T`` (or ``T h Tᵀ``) with ``T = [[I, 0], [-K, I]]`` (:func:`_centring`),
-    then scaled: ``s_i s_j (·)_ij``."""
-    n = h.shape[2]
-    out = h.copy()
-    if transpose:
-        # T h Tᵀ: rows/cols of t get -K θ added: (T h Tᵀ)_tt = h_tt - K h_θt - h_tθ Kᵀ + K h_θθ Kᵀ
-        kt = [
-            [sum((k[j][a] * h[a, b] for a in range(3)), np.zeros(n)) for b in range(3)]
-            for j in range(3)
-        ]  # fmt: skip  (K h_θθ)_jb
-        for j in range(3):
-            for b in range(3):
-                out[3 + j, b] = out[b, 3 + j] = h[3 + j, b] - kt[j][b]
-        for i in range(3):
-            for j in range(i + 1):
-                v = h[3 + i, 3 + j].copy()
-                for a in range(3):
-                    v -= k[i][a] * h[a, 3 + j] + h[3 + i, a] * k[j][a] - kt[i][a] * k[j][a]
-                out[3 + i, 3 + j] = out[3 + j, 3 + i] = v
-    else:
-        ht = [
-            [sum((h[3 + i, 3 + j] * k[j][a] for j in range(3)), np.zeros(n)) for a in range(3)]
-            for i in range(3)
-        ]  # fmt: skip  (H_tt K)_ia
-        for a in range(3):
-            for j in range(3):
-                out[a, 3 + j] = out[3 + j, a] = h[a, 3 + j] - ht[j][a]
-        for a in range(3):
-            for b in range(a + 1):
-                v = h[a, b].copy()
-                for j in range(3):
-                    v -= k[j][a] * h[3 + j, b] + h[a, 3 + j] * k[j][b] - k[j][a] * ht[j][b]
-                out[a, b] = out[b, a] = v
-    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
-    return scaled
 
 
 def _scales(st: _Stats, radius: F64) -> F64:
@@ -402,9 +404,7 @@ def _largest_eigenvalue(h: F64, keep: Bool) -> F64:
     n = h.shape[2]
     diag = np.stack([np.where(keep[i], h[i, i], -np.inf) for i in range(6)])
     col = np.argmax(diag, axis=0)
-    v = np.where(
-        keep, np.stack([np.choose(col, [h[i, j] for j in range(6)]) for i in range(6)]), 0.0
-    )
+    v = np.where(keep, np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :], 0.0)
     lam = np.zeros(n)
     for _ in range(_POWER_STEPS):
         hv = np.einsum("ijn,jn->in", h, v)
@@ -524,7 +524,7 @@ def _lsq_surface(
 
     # ---- identifiability at the identity
     zero = np.zeros((3, n))
-    h, g = _normal_equations(st, zero, zero)
+    h, g = _normal_equations(st, zero, zero, identity=True)
     radius, centre = _scale(st)
     candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
     if fixed is not None:
@@ -548,21 +548,22 @@ def _lsq_surface(
     # equations are at hand) or from the point features' lsq6
     held = ~solved | degenerate[None, :]
     angles, t = _start(nom, meas, sig, surf, used)
-    angles = np.where(held[:3], 0.0, angles)
-    t = np.where(held[3:], 0.0, t)
-    if np.any(angles) or np.any(t):
-        h, g = _normal_equations(st, angles, t)
+    x = np.concatenate([np.where(held[:3], 0.0, angles), np.where(held[3:], 0.0, t)])
+    if np.any(x):
+        h, g = _normal_equations(st, x[:3], x[3:])
     singular = np.zeros(n, dtype=bool)
+    low: F64 | None = None
     for _ in range(iterations):
         low, singular = cholesky_planes(_hold(h, held))
         step = np.where(held | singular[None, :], 0.0, cholesky_solve(low, g))
-        angles = angles + step[:3]
-        t = t + step[3:]
+        x = x + step
         # Converged: the next step is of the order of this one squared (or, with
         # residuals, this one times their tiny curvature) — below the rounding floor.
-        if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(np.concatenate([angles, t])))):
-            break  # the normal matrix of the last iterate serves the uncertainty
-        h, g = _normal_equations(st, angles, t)
+        if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
+            break  # the normal matrix of the last iterate (and its factor) serve the uncertainty
+        h, g = _normal_equations(st, x[:3], x[3:])
+        low = None
+    angles, t = x[:3], x[3:]
     _flag(
         degenerate,
         reasons,
@@ -571,16 +572,19 @@ def _lsq_surface(
     )
 
     # ---- uncertainty and conditioning of the solved block
-    low, sing_final = cholesky_planes(_hold(h, held))
+    sing_final = singular
+    if low is None:
+        low, sing_final = cholesky_planes(_hold(h, held))
     cov = cholesky_inverse(low)
     var = np.stack([cov[i, i] for i in range(6)])
     sigma = np.where(held | sing_final[None, :], np.nan, np.sqrt(np.maximum(var, 0.0)))
     sigma[:, ~st.known] = np.nan
-    tmat = _centring(np.nan_to_num(angles), centre, solved)
+    rot, axes = rot_axes(np.nan_to_num(angles))
+    tmat = centring(rot, axes, centre, solved)
     scale = _scales(st, radius)
-    hs = _congruent(h, tmat, scale)  # Tᵀ H T, scaled
+    hs = congruent(h, tmat, scale)  # Tᵀ H T, scaled
     # (Tᵀ H T)⁻¹ = T⁻¹ H⁻¹ T⁻ᵀ, T⁻¹ = T with the shift's sign flipped.
-    inv_s = _congruent(cov, _inverse_shift(tmat), 1.0 / scale, transpose=True)
+    inv_s = congruent_inverse(cov, tmat, 1.0 / scale)
     keep = ~held[:, None, :] & ~held[None, :, :]
     hs_held = np.where(keep, hs, 0.0)
     inv_s = np.where(keep, inv_s, 0.0)
@@ -597,7 +601,7 @@ def _lsq_surface(
             for c in condition[ill]
         ]
         degenerate[ill] = True
-    return _assemble(st, used, sig, angles, t, solved, free, degenerate, reasons,
+    return _assemble(st, used, sig, rot, angles, t, solved, free, degenerate, reasons,
                      sigma, condition)  # fmt: skip
 
 
@@ -605,6 +609,7 @@ def _assemble(
     st: _Stats,
     used: Bool,
     sig: F64,
+    rot: F64,
     angles: F64,
     t: F64,
     solved: Bool,
@@ -617,16 +622,18 @@ def _assemble(
     bad = degenerate
     angles = np.where(bad, np.nan, np.where(solved[:3], angles, 0.0))
     t = np.where(bad, np.nan, np.where(solved[3:], t, 0.0))
-    rot = _rot_planes(angles)
-    fitted = np.empty_like(st.nt)
-    for i in range(3):
-        fitted[i] = (rot[i, 0][None] * st.nt[0] + rot[i, 1][None] * st.nt[1]
-                     + rot[i, 2][None] * st.nt[2] + t[i][None])  # fmt: skip
+    # ``rot`` is at the iterate, whose held angles are 0: the rotation of ``angles``.
+    rot = np.where(bad, np.nan, rot)
+    fitted = rot[:, 0][:, None] * st.nt[0]
+    fitted += rot[:, 1][:, None] * st.nt[1]
+    fitted += rot[:, 2][:, None] * st.nt[2]
+    fitted += t[:, None]
     residual = st.mt - fitted
     # A surface point: the signed distance along the fitted normal R n, and the foot of
     # the measured point on the fitted face.
-    rn = np.stack([rot[i, 0][None] * st.nn[0] + rot[i, 1][None] * st.nn[1]
-                   + rot[i, 2][None] * st.nn[2] for i in range(3)])  # fmt: skip
+    rn = rot[:, 0][:, None] * st.nn[0]
+    rn += rot[:, 1][:, None] * st.nn[1]
+    rn += rot[:, 2][:, None] * st.nn[2]
     dist = np.sum(residual * rn, axis=0)
     residual = np.where(st.surf[None], dist[None] * rn, residual)
     fitted = st.mt - residual

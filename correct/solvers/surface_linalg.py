@@ -1,0 +1,118 @@
+"""Stacked 3×3 / 6×6 plane algebra for :mod:`correct.solvers.surface`.
+
+Planes as in :mod:`correct.linalg` (batch axis last). A 3×3 product here is three
+multiplies and two adds of whole ``(3, 3, n)`` stacks instead of 45 operations on
+``(n,)`` vectors, in the same order per entry (the same numbers as
+:func:`~correct.solvers.fit._matmul`); the congruences and the power iteration of the
+condition estimate are written the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from correct.solvers.fit import F64, Bool
+
+
+def mm(a: F64, b: F64) -> F64:
+    """``a @ b`` of ``(3, 3, n)`` planes (``a`` may have any number of rows)."""
+    out: F64 = a[:, 0, None] * b[0][None]
+    out += a[:, 1, None] * b[1][None]
+    out += a[:, 2, None] * b[2][None]
+    return out
+
+
+def mm_t(a: F64, b: F64) -> F64:
+    """``a @ bᵀ`` of ``(3, 3, n)`` planes."""
+    out: F64 = a[:, 0, None] * b[:, 0][None]
+    out += a[:, 1, None] * b[:, 1][None]
+    out += a[:, 2, None] * b[:, 2][None]
+    return out
+
+
+def rot_axes(angles: F64) -> tuple[F64, F64]:
+    """``R = Rz(C) · Rx(A) · Ry(B)`` ``(3, 3, n)`` and the body axes ``F`` ``(3, 3, n)``
+    (row ``a``: ``f_a`` with ``∂R/∂θ_a = R [f_a]×``) of ``(3, n)`` angles ``(A, C, B)``;
+    the numbers of :func:`~correct.solvers.fit._rot_planes` and
+    :func:`~correct.solvers.uncertainty._body_axes`, sharing their sines and cosines."""
+    ca, sa = np.cos(angles[0]), np.sin(angles[0])
+    cc, sc = np.cos(angles[1]), np.sin(angles[1])
+    cb, sb = np.cos(angles[2]), np.sin(angles[2])
+    ssb, scb = sa * sb, sa * cb
+    r = np.empty((3, 3, angles.shape[1]))
+    r[0, 0], r[0, 1], r[0, 2] = cc * cb - sc * ssb, -sc * ca, cc * sb + sc * scb
+    r[1, 0], r[1, 1], r[1, 2] = sc * cb + cc * ssb, cc * ca, sc * sb - cc * scb
+    r[2, 0], r[2, 1], r[2, 2] = -ca * sb, sa, ca * cb
+    f = np.zeros((3, 3, angles.shape[1]))
+    f[0, 0], f[0, 2] = cb, sb
+    f[1, 0], f[1, 1], f[1, 2] = -ca * sb, sa, ca * cb
+    f[2, 1] = 1.0
+    return r, f
+
+
+def centring(rot: F64, axes: F64, centre: F64, solved: Bool) -> F64:
+    """``K`` ``(3, 3, n)``, ``K[j, a] = (R (f_a × c))_j`` (0 where ``t_j`` or ``θ_a`` is
+    held): with the solved translations taken at ``centre`` (``t' = t + R c``),
+    ``dt_j = dt'_j - Σ_a K[j, a] dθ_a``."""
+    c = centre
+    cross = np.stack(
+        [
+            axes[:, 1] * c[2] - axes[:, 2] * c[1],
+            axes[:, 2] * c[0] - axes[:, 0] * c[2],
+            axes[:, 0] * c[1] - axes[:, 1] * c[0],
+        ],
+        axis=1,
+    )  # fmt: skip  (a, component)
+    k = mm_t(rot, cross)
+    out: F64 = np.where(solved[3:, None, :] & solved[None, :3, :], k, 0.0)
+    return out
+
+
+def _lower(m: F64) -> None:
+    """Mirror the lower triangle of ``(3, 3, n)`` planes onto the upper (in place)."""
+    m[0, 1], m[0, 2], m[1, 2] = m[1, 0], m[2, 0], m[2, 1]
+
+
+def congruent(h: F64, k: F64, scale: F64) -> F64:
+    """``Tᵀ h T`` with ``T = [[I, 0], [-K, I]]`` (:func:`centring`), then scaled:
+    ``s_i s_j (·)_ij``."""
+    h_aa, h_at, h_ta, h_tt = h[:3, :3], h[:3, 3:], h[3:, :3], h[3:, 3:]
+    htk = mm(h_tt, k)  # (H_tt K)[j, a]
+    out = h.copy()
+    v = h_aa.copy()
+    for j in range(3):
+        v -= (
+            k[j][:, None] * h_ta[j][None]
+            + h_at[:, j][:, None] * k[j][None]
+            - (k[j][:, None] * htk[j][None])
+        )
+    _lower(v)
+    out[:3, :3] = v
+    at = h_at - htk.transpose(1, 0, 2)
+    out[:3, 3:] = at
+    out[3:, :3] = at.transpose(1, 0, 2)
+    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
+    return scaled
+
+
+def congruent_inverse(h: F64, k: F64, scale: F64) -> F64:
+    """``T h Tᵀ`` with ``T = [[I, 0], [K, I]]`` (the inverse of :func:`congruent`'s,
+    ``K`` as :func:`centring` gives it), then scaled: ``s_i s_j (·)_ij``."""
+    k = -k
+    h_aa, h_at, h_ta, h_tt = h[:3, :3], h[:3, 3:], h[3:, :3], h[3:, 3:]
+    kh = mm(k, h_aa)  # (K H_θθ)[j, b]
+    out = h.copy()
+    ta = h_ta - kh
+    out[3:, :3] = ta
+    out[:3, 3:] = ta.transpose(1, 0, 2)
+    v = h_tt.copy()
+    for a in range(3):
+        v -= (
+            k[:, a][:, None] * h_at[a][None]
+            + h_ta[:, a][:, None] * k[:, a][None]
+            - (kh[:, a][:, None] * k[:, a][None])
+        )
+    _lower(v)
+    out[3:, 3:] = v
+    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
+    return scaled
