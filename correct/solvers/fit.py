@@ -246,11 +246,25 @@ def _stats(nom: F64, meas: F64, sig: F64, used: Bool, *, moments: bool = True) -
 
 def _rot_planes(angles: F64) -> F64:
     """``(3, 3, n)`` ``R = Rz(C) · Rx(A) · Ry(B)`` of ``(3, n)`` angles ``(A, C, B)``."""
-    ca, sa = np.cos(angles[0]), np.sin(angles[0])
-    cc, sc = np.cos(angles[1]), np.sin(angles[1])
-    cb, sb = np.cos(angles[2]), np.sin(angles[2])
+    return rot_from_trig(*trig(angles))
+
+
+def trig(angles: F64) -> tuple[F64, F64, F64, F64, F64, F64]:
+    """``cos A, sin A, cos C, sin C, cos B, sin B`` of ``(3, n)`` angles ``(A, C, B)``."""
+    return (
+        np.cos(angles[0]),
+        np.sin(angles[0]),
+        np.cos(angles[1]),
+        np.sin(angles[1]),
+        np.cos(angles[2]),
+        np.sin(angles[2]),
+    )
+
+
+def rot_from_trig(ca: F64, sa: F64, cc: F64, sc: F64, cb: F64, sb: F64) -> F64:
+    """``(3, 3, n)`` ``R = Rz(C) · Rx(A) · Ry(B)`` from the angles' cosines and sines."""
     ssb, scb = sa * sb, sa * cb
-    r = np.empty((3, 3, angles.shape[1]))
+    r = np.empty((3, 3, ca.shape[0]))
     r[0, 0], r[0, 1], r[0, 2] = cc * cb - sc * ssb, -sc * ca, cc * sb + sc * scb
     r[1, 0], r[1, 1], r[1, 2] = sc * cb + cc * ssb, cc * ca, sc * sb - cc * scb
     r[2, 0], r[2, 1], r[2, 2] = -ca * sb, sa, ca * cb

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from correct.solvers.fit import F64, Bool
+from correct.solvers.fit import F64, Bool, rot_from_trig, trig
 
 
 def mm(a: F64, b: F64) -> F64:
@@ -35,14 +35,8 @@ def rot_axes(angles: F64) -> tuple[F64, F64]:
     (row ``a``: ``f_a`` with ``∂R/∂θ_a = R [f_a]×``) of ``(3, n)`` angles ``(A, C, B)``;
     the numbers of :func:`~correct.solvers.fit._rot_planes` and
     :func:`~correct.solvers.uncertainty._body_axes`, sharing their sines and cosines."""
-    ca, sa = np.cos(angles[0]), np.sin(angles[0])
-    cc, sc = np.cos(angles[1]), np.sin(angles[1])
-    cb, sb = np.cos(angles[2]), np.sin(angles[2])
-    ssb, scb = sa * sb, sa * cb
-    r = np.empty((3, 3, angles.shape[1]))
-    r[0, 0], r[0, 1], r[0, 2] = cc * cb - sc * ssb, -sc * ca, cc * sb + sc * scb
-    r[1, 0], r[1, 1], r[1, 2] = sc * cb + cc * ssb, cc * ca, sc * sb - cc * scb
-    r[2, 0], r[2, 1], r[2, 2] = -ca * sb, sa, ca * cb
+    ca, sa, cc, sc, cb, sb = trig(angles)
+    r = rot_from_trig(ca, sa, cc, sc, cb, sb)
     f = np.zeros((3, 3, angles.shape[1]))
     f[0, 0], f[0, 2] = cb, sb
     f[1, 0], f[1, 1], f[1, 2] = -ca * sb, sa, ca * cb
