@@ -18,7 +18,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.json as pj
 
-from .columnar import I64, NS, Mask, Part, Piece, tcp_part
+from . import jsontemplate as jt
+from .columnar import I64, NS, Mask, Part, Piece, arrow, tcp_part
 from .schema import Role
 
 _SMALLEST = 1  # halve a rejected run down to the single messages the reader rejects
@@ -53,6 +54,20 @@ def _ndjson(buf: np.ndarray, starts: I64, lengths: I64) -> bytes:
     return out.tobytes()
 
 
+def _utf8(piece: Piece) -> I64:
+    """The messages whose payload is valid UTF-8 (Arrow's reader would take the others,
+    Python's ``json`` does not)."""
+    buf, starts, lengths, _ = piece
+    good = []
+    for i, (s, k) in enumerate(zip(starts.tolist(), lengths.tolist(), strict=True)):
+        try:
+            buf[s : s + k].tobytes().decode("utf-8")
+        except UnicodeDecodeError:
+            continue
+        good.append(i)
+    return np.asarray(good, dtype=np.int64)
+
+
 def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -> None:
     buf, starts, lengths, _ = piece
     try:
@@ -74,21 +89,51 @@ def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -
     out.append((which, table))
 
 
+def _template_of(piece: Piece) -> jt.Template | None:
+    """The byte shape of the piece's first payloads (the first that has one of three)."""
+    buf, starts, lengths, _ = piece
+    for i in range(min(3, starts.size)):
+        s, k = int(starts[i]), int(lengths[i])
+        tpl = jt.template(buf[s : s + k].tobytes())
+        if tpl is not None:
+            return tpl
+    return None
+
+
 def _json_tcp(piece: Piece, topic: str) -> Part:
+    """Payloads of the piece's template shape by the template scan, the others (other
+    key orders, white space, extra keys) by Arrow's JSON reader."""
+    buf, starts, lengths, log_times = piece
+    n = starts.size
+    tpl = _template_of(piece)
+    if tpl is None:
+        ok, stamp, frames, v = _arrow_tcp(piece)
+        return tcp_part(n, ok, stamp, frames, v, log_times[ok], topic)
+    regular, sec, nsec, frames, v = jt.scan(buf, starts, lengths, tpl)
+    stamp = sec * NS + nsec
+    rest = np.flatnonzero(~regular)
+    if rest.size:
+        ok2, stamp2, frames2, v2 = _arrow_tcp((buf, starts[rest], lengths[rest], log_times[rest]))
+        if ok2.any():
+            got = np.concatenate([np.flatnonzero(regular), rest[ok2]])
+            order = np.argsort(got, kind="stable")
+            take = arrow(order)
+            stamp = np.concatenate([stamp, stamp2])[order]
+            v = np.concatenate([v, v2])[order]
+            frames = pa.concat_arrays([frames, frames2]).take(take)
+            regular[rest[ok2]] = True
+    return tcp_part(n, regular, stamp, frames, v, log_times[regular], topic)
+
+
+def _arrow_tcp(piece: Piece) -> tuple[Mask, I64, pa.Array, np.ndarray]:
+    """The piece by Arrow's JSON reader: the mask of the messages it read, and their
+    stamps, frame ids and (m, 7) values in message order."""
     n = piece[1].size
     ok = np.zeros(n, dtype=bool)
     got: list[tuple[I64, pa.Table]] = []
-    _read(piece, np.arange(n), ok, got)
+    _read(piece, _utf8(piece), ok, got)
     if not got:
-        return tcp_part(
-            n,
-            ok,
-            np.empty(0, np.int64),
-            pa.array([], pa.string()),
-            np.empty((0, 7)),
-            np.empty(0, np.int64),
-            topic,
-        )
+        return ok, np.empty(0, np.int64), pa.array([], pa.string()), np.empty((0, 7))
     which = np.concatenate([w for w, _ in got])
     flat = pa.concat_tables([t for _, t in got]).flatten().flatten().flatten()
     names = [
@@ -120,8 +165,7 @@ def _json_tcp(piece: Piece, topic: str) -> Part:
     sec, nsec = num(cols[0]).astype(np.int64), num(cols[1]).astype(np.int64)
     v = np.column_stack([num(c).astype(np.float64) for c in cols[2:9]])
     frames = cols[9].take(take)
-    idx = which[rows]
-    return tcp_part(n, ok, sec * NS + nsec, frames, v, piece[3][idx], topic)
+    return ok, sec * NS + nsec, frames, v
 
 
 _DECODERS: dict[Role, Callable[[Piece, str], Part]] = {Role.TCP_POSE: _json_tcp}

@@ -224,3 +224,111 @@ def test_simulated_log_counts_slow_path(tmp_path: Path, encoding: str) -> None:
         )
         assert by_role[role].messages_slow_path == slow
         assert by_role[role].messages_read > 0
+
+
+def test_json_template_shapes(tmp_path: Path) -> None:
+    """Payloads in one writer's byte shape go through the template scan; every variant
+    around them (numbers of any form, frame ids, other shapes) gives the per-message
+    decoder's table, -0.0 and NaN bits included."""
+    import numpy as np
+
+    from ingest import jsontemplate as jt
+    from ingest.jsonscan import _template_of
+
+    def compact(m: dict) -> bytes:
+        return json.dumps(m, separators=(",", ":"), ensure_ascii=False).encode()
+
+    def raw_pose(x: str, frame: str = "base", sec: str = "1765000000", w: str = "1.0") -> bytes:
+        return (
+            f'{{"timestamp":{{"sec":{sec},"nsec":5}},"frame_id":"{frame}",'
+            f'"pose":{{"position":{{"x":{x},"y":2.5,"z":-3}},'
+            f'"orientation":{{"x":0,"y":0.0,"z":0.0,"w":{w}}}}}}}'
+        ).encode()
+
+    payloads = [compact(_pif(i)) for i in range(200)]
+    numbers = [
+        "1e5",
+        "1E-5",
+        "1.5e+3",
+        "-0",
+        "-0.0",
+        "0",
+        "-0e0",
+        "123456789012345678901234567890",
+        "0.1",
+        "1e400",
+        "NaN",
+        "Infinity",
+        "-Infinity",
+        "5e-324",
+        # not JSON numbers (Arrow would take most): the per-message decoder loses them
+        "+1",
+        "01",
+        "-01",
+        ".5",
+        "1.",
+        "1.e5",
+        "1.E5",
+        "inf",
+        "nan",
+        "0x10",
+        "1e",
+        "--1",
+        "null",
+        '"1.5"',
+        "true",
+        "[1]",
+        "1 ",
+        " 1",
+    ]
+    payloads += [raw_pose(x) for x in numbers]
+    payloads += [raw_pose("1", sec=s) for s in ("1.0", "1e9", "-0", "01", "0")]
+    payloads += [
+        raw_pose("1", frame=f)
+        for f in ("", "Werkstück", "工具", "a,b", 'a\\"b', "tab\\tx", "a}b", "x.e", "q\\u00e9")
+    ]
+    payloads += [raw_pose("1", frame="raw\x01ctl"), raw_pose("1", frame='a"b')]
+    payloads.append(raw_pose("1").replace(b'"base"', b'"ba\xffse"'))  # invalid UTF-8
+    payloads.append(raw_pose("1", w="0.5"))  # not a unit quaternion
+    payloads.append(raw_pose("1", frame="ns:frame"))  # a colon in the frame id
+    m = _pif(7)
+    m["extra"] = 1
+    payloads.append(compact(m))  # an extra key
+    m = _pif(8)
+    m["pose"]["position"] = {"z": 1.0, "x": 2.0, "y": 3.0}
+    payloads.append(compact(m))  # another key order
+    m = _pif(9)
+    del m["pose"]["position"]["y"]
+    payloads.append(compact(m))  # a missing key
+    m = _pif(10)
+    m["pose"]["position"]["y"] = None
+    payloads.append(compact(m))  # null
+    payloads.append(json.dumps(_pif(11)).encode())  # white space
+    payloads.append(json.dumps(_pif(12), indent=2).encode())
+    payloads.append(compact(_pif(13)) + b"  ")  # trailing white space
+    payloads.append(b" " + compact(_pif(14)))
+    payloads.append(compact(_pif(15))[:-1])  # cut short
+    payloads.append(compact(_pif(16)) + b"}")
+    payloads.append(raw_pose("1").replace(b'"sec"', b'"sec","sec":1'))  # duplicate key
+    payloads += [compact(_pif(i)) for i in range(200, 300)]
+    path = tmp_path / "tcp.template.mcap"
+    _json_log(path, payloads)
+    _compare(path)
+    raw = scan(path)
+    (buf,) = raw.channels.values()
+    fast_regular = 0
+    for piece in buf.pieces:
+        tpl = _template_of(piece)
+        if tpl is None:  # a chunk of irregular payloads only
+            continue
+        fast_regular += int(jt.scan(piece[0], piece[1], piece[2], tpl)[0].sum())
+    assert fast_regular >= 300  # the writer's own shape took the template scan
+    schema = raw.schemas[buf.channel.schema_id]
+    args = (wk.Role.TCP_POSE, "json", schema.name, schema.data, TOPIC)
+    fast = decode_channel(*args, buf.pieces).table
+    ref = decode_channel(*args, buf.pieces, columnar=False).table
+    assert fast.equals(ref)
+    for name in ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz"):
+        a = fast.column(name).to_numpy()
+        b = ref.column(name).to_numpy()
+        assert np.array_equal(a.view(np.uint64), b.view(np.uint64))  # -0.0, NaN bits
