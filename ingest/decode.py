@@ -86,17 +86,27 @@ def _str(msg: Any, name: str) -> str:
     return v
 
 
+_I64_MAX = 2**63 - 1
+
+
+def _in_range(ns: int) -> int:
+    # An int64 nanosecond column holds 1677-09-21 .. 2262-04-11: a stamp outside is damage.
+    if not -_I64_MAX - 1 <= ns <= _I64_MAX:
+        raise MessageError("timestamp out of range (past the year 2262)")
+    return ns
+
+
 def _time(msg: Any, style: str) -> int:
     if style == _Style.ros2:
         t = _get(msg, "header").stamp if hasattr(msg, "header") else _get(msg, "stamp")
-        return int(t.sec) * _NS + int(t.nanosec)
+        return _in_range(int(t.sec) * _NS + int(t.nanosec))
     t = _get(msg, "timestamp")
     if style == _Style.protobuf:
-        return int(t.seconds) * _NS + int(t.nanos)
+        return _in_range(int(t.seconds) * _NS + int(t.nanos))
     sec, nsec = _get(t, "sec"), _get(t, "nsec")
     if not isinstance(sec, int) or not isinstance(nsec, int):
         raise MessageError("timestamp is not {sec, nsec} integers")
-    return sec * _NS + nsec
+    return _in_range(sec * _NS + nsec)
 
 
 def _xyz(msg: Any, scale: float = 1.0) -> tuple[float, float, float]:

@@ -643,11 +643,18 @@ def _int(v: Any, path: str) -> int:
     return int(v)
 
 
+def _ns_in_range(ns: int, path: str) -> int:
+    """Nanoseconds an int64 column holds (1677..2262); beyond is damage, not a time."""
+    if not -(2**63) <= ns < 2**63:
+        raise MessageFieldError(path, "is a time out of range (past the year 2262)")
+    return ns
+
+
 def as_time_ns(value: Any, path: str = "value") -> int:
     """Nanoseconds from ``{sec, nanosec}``, ``{sec, nsec}``, ``{seconds, nanos}`` or an
     integer of nanoseconds."""
     if isinstance(value, numbers.Integral) and not isinstance(value, bool):
-        return int(value)
+        return _ns_in_range(int(value), path)
     for sec_name, ns_name in (("sec", "nanosec"), ("sec", "nsec"), ("seconds", "nanos")):
         sec, ns = _get(value, sec_name), _get(value, ns_name)
         if sec is _MISSING or ns is _MISSING:
@@ -655,7 +662,7 @@ def as_time_ns(value: Any, path: str = "value") -> int:
         s, n = _int(sec, f"{path}.{sec_name}"), _int(ns, f"{path}.{ns_name}")
         if not 0 <= n < _NS:
             raise MessageFieldError(f"{path}.{ns_name}", f"is {n}, outside 0..999999999")
-        return s * _NS + n
+        return _ns_in_range(s * _NS + n, path)
     raise MessageFieldError(
         path,
         "is not a time: need {sec, nanosec}, {sec, nsec}, {seconds, nanos} or integer "

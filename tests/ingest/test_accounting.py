@@ -181,3 +181,37 @@ def test_reading_problems_reach_the_ingest_table(tmp_path: Path, tables) -> None
     assert (
         "runs past the end of the file" in row["problems"] or "inside a record" in row["problems"]
     )
+
+
+def test_a_stamp_past_the_int64_range_is_lost_not_a_crash(tmp_path) -> None:
+    """A damaged ``sec`` (here 17,650,000,000 s) cannot fit the ns column: lost, with why."""
+    import json
+
+    from mcap.writer import Writer
+
+    from ingest import wellknown as wk
+    from ingest.reader import read_log
+
+    path = tmp_path / "stamp.mcap"
+    with path.open("wb") as f:
+        w = Writer(f)
+        w.start()
+        sid = w.register_schema(
+            "posetrail.PartEvent", "jsonschema", wk.json_schema_bytes("posetrail.PartEvent")
+        )
+        cid = w.register_channel("/events", "json", sid)
+        for i, sec in enumerate((1_765_000_000, 17_650_000_000)):
+            body = {
+                "timestamp": {"sec": sec, "nsec": 0},
+                "part_id": f"P-{i}",
+                "job_id": "J",
+                "program_id": "PRG",
+                "fixture_id": "F",
+                "event": "start",
+            }
+            w.add_message(cid, 10**18 + i, json.dumps(body).encode(), 10**18 + i)
+        w.finish()
+    report = read_log(path).report
+    (events,) = [t for t in report.topics if t.topic == "/events"]
+    assert (events.messages_decoded, events.messages_lost) == (1, 1)
+    assert dict(events.reasons) == {"timestamp out of range (past the year 2262)": 1}

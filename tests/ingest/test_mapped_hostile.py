@@ -14,7 +14,7 @@ import struct
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -89,6 +89,7 @@ def _rewrite(src: Path, dst: Path, rng: random.Random, enc: str) -> int:
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(seed=st.integers(0, 2**32 - 1), enc=st.sampled_from(["ros2", "json"]))
+@example(seed=4541, enc="json")  # a stamp past 2262 once overflowed the int64 column
 def test_hostile_payloads_in_mapped_channels(
     cells: dict[str, tuple[Path, Path]], tmp_path: Path, seed: int, enc: str
 ) -> None:
