@@ -1,10 +1,12 @@
-"""Protobuf TCP poses (``foxglove.PoseInFrame``) parsed by the upb runtime in one pass.
+"""Protobuf TCP poses (``foxglove.PoseInFrame``) in bulk.
 
-The parser is built from the FileDescriptorSet embedded in the file. Each payload is
-parsed once and its fields gathered into arrays; a payload upb rejects is left to the
-per-message decoder, which names the reason. Proto3 leaves unset fields at zero: a
-message without a pose has a zero quaternion and is lost ("not a unit quaternion"), as
-the per-message decoder would have it.
+A file whose embedded descriptor has the ``PoseInFrame`` layout is read by the
+vectorised wire reader of :mod:`.protowire` (all messages of a piece at once). Otherwise
+each payload is parsed once by the upb runtime (a parser built from the
+FileDescriptorSet embedded in the file) and its fields gathered into arrays; a payload
+upb rejects is left to the per-message decoder, which names the reason. Proto3 leaves
+unset fields at zero: a message without a pose has a zero quaternion and is lost ("not a
+unit quaternion"), as the per-message decoder would have it.
 """
 
 from __future__ import annotations
@@ -18,7 +20,21 @@ import pyarrow as pa
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from .columnar import NS, Part, Piece, tcp_part
+from .protowire import layout_matches, read_pose_in_frame
 from .schema import Role
+
+
+@functools.lru_cache(maxsize=64)
+def _wire_layout(schema_name: str, schema_data: bytes) -> bool:
+    """Whether the file's descriptor is the ``PoseInFrame`` layout :mod:`.protowire` reads."""
+    try:
+        fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
+        pool = descriptor_pool.DescriptorPool()
+        for fd in fds.file:
+            pool.Add(fd)
+        return layout_matches(pool.FindMessageTypeByName(schema_name))
+    except Exception:
+        return False
 
 
 @functools.lru_cache(maxsize=64)
@@ -72,5 +88,7 @@ def protobuf_decoder(
     """The bulk decoder for a protobuf channel of this role, if there is one."""
     if role is not Role.TCP_POSE:
         return None
+    if _wire_layout(schema_name, schema_data):
+        return read_pose_in_frame
     parse = _parser(schema_name, schema_data)
     return _pb_tcp(parse) if parse is not None else None
