@@ -239,27 +239,43 @@ Timings vary by ±30 % between runs on this shared 2-core machine.
 The mixed point / surface solver (`correct.solvers.surface.lsq_surface`; "s" surface
 points, "p" point features): per 8,192-part chunk the statistics of the features (the
 point moments only where the chunk has point features), the normal equations at the
-identity (R = I, no products; they also decide the solved parameters), two to three
-Gauss-Newton steps, each one evaluation of the 6×6 normal equations in the body frame
-(closed-form moments for point features, one fused sum per entry for surface points)
-turned to the parameters by stacked 3×3 plane products
-(`correct/solvers/surface_linalg.py`), and an unrolled batched Cholesky by columns
-whose last factor also gives the covariance; then the condition number (power
-iteration on the centred, scaled block and its inverse). Every number is that of
-commit d404048 bit for bit (same iterates, same stopping rule; checked on all patterns,
-masks, locks, dofs and unknown sigmas). Old (d404048) against new, interleaved in one
-process, best of 3 × 3 (lsq6 747,319 parts/s there): 3-2-1 153,616 → 157,659, 2+1+1
-188,575 → 236,426, 1d 291,734 → 345,977, mixed 110,278 → 124,123, robust 73,195 →
-88,439 parts/s. 3-2-1 stays at about a fifth of lsq6, the 300k target missed: four
-evaluations of the normal equations per chunk (identity + three steps; the fourth
-step, ~3e-13, certifies the third iterate, whose normal matrix gives the sigmas — a
-closer start or per-part stopping would move that point by up to the 1e-6 stopping
-step, and the sigmas with it), each about twenty passes over the (3, k, n) feature
-arrays (1.2 MB per 8,192-part chunk, beyond the L2 cache) and 21 fused sums, about 30 %
-of the time; the rest is spread over the statistics, the identification, four
-Cholesky factors, the centring congruences and ten 6×6 power-iteration products of the
-condition estimate, and the residuals, none above 10 %: the time is memory traffic of
-whole-chunk temporaries, which fewer numpy calls alone do not reduce."""
+identity (R = I, no products; they also decide the solved parameters), three
+Gauss-Newton steps and a fourth that certifies the third, each one evaluation of the
+6×6 normal equations in the body frame (closed-form moments for point features, one
+fused sum per entry for surface points), and an unrolled batched Cholesky by columns;
+then the condition number (power iteration on the centred, scaled block and its
+inverse). When nothing is held (3-2-1, mixed) the steps are solved in the body frame
+and mapped to the angles in closed form (the same iterates: J_θ = J_body M, M
+invertible), so the normal matrix is turned to the parameters (six 3×3 plane
+products) once, for the sigmas, instead of per step; the lever arms q = Rᵀm − Rᵀt and
+the fitted points are one fused einsum each instead of stacked broadcast products.
+Results move at rounding level only (against d404048/f120e7a on 100k parts of every
+pattern, masks, locks, dofs, unknown sigmas, robust_surface: offsets ≤ 4e-13 mm /
+7e-14°, sigmas ≤ 1e-14 relative, identical dofs, statuses and reasons; the
+exceptions are parts that were already ill-posed — an exactly determined, badly
+conditioned masked part that never converges in 30 iterations, whose numbers are
+arbitrary either way, and condition estimates of a few masked parts, up to 40 %
+apart, where the four-step power iteration is far from converged (with 60 steps old and
+new agree: 1,466 and 74 where the four-step figures were 1,466 / 915 and 69 / 50)).
+Old against new, interleaved in one process, CPU time, best of 5–7
+(lsq6 ~710–760k parts/s there): 3-2-1 +2 to +13 % (e.g. 170,892 → 173,653 and
+171,788 → 187,082), mixed +2–6 %, robust +5 %; 2+1+1 and 1d (parameters held, the
+unchanged parameter-space path) within the ±10 % noise. 3-2-1 stays near a fifth of
+lsq6, the 300k target missed. What was tried and measured: chunks of 1,024–16,384
+parts (2,048–8,192 equal within noise, 1,024 −20 %, 16,384 −30 %: per-call overhead
+against cache); stopping one evaluation earlier and taking the sigmas from the
+previous iterate's normal matrix (+7 %) moves mixed-part offsets by 5e-9 mm and
+sigmas by 4e-7 — over the rounding budget, not kept; einsum 3×3 products and
+congruences (4× faster alone) were no faster inside the solver. Steps per iteration
+on 3-2-1 from the identity: 2.1 mm, 0.16 mm, 1e-4 mm, 3e-13 mm — the third step is
+still large in translation (angle error times lever arm), so two steps and a check do
+not suffice. Identifiability (the identity's normal equations, which are also the
+first step, plus scaling and the Schur elimination) is about 7 % of the time; it
+cannot be cached per nominal layout because a surface point's rows use the measured
+contact (the nominal is any point of the face). The remaining time is spread over the
+four normal-equation evaluations (~25 %), the condition estimate (~20 %: (6, 6, n)
+planes of 2.4 MB per chunk, past the 2 MB L2), residuals, statistics and the Cholesky
+factors, none dominant."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

@@ -17,7 +17,10 @@ an iteration costs the same per feature whatever its kind. Gauss-Newton on the s
 parameters ``θ = (A, C, B)`` (``R = Rz(C) · Rx(A) · Ry(B)``) and ``t = (px, py, pz)``,
 from the identity, or from :func:`~correct.solvers.lsq6` on the part's point features
 when it has three or more; the 6×6 normal equations are solved by an unrolled batched
-Cholesky (:func:`~correct.linalg.cholesky_planes`), no LAPACK call per part.
+Cholesky (:func:`~correct.linalg.cholesky_planes`), no LAPACK call per part. When no
+parameter of a chunk is held the steps are solved in the body frame and mapped to the
+parameters (:func:`_body_step`, the same iterates), the normal matrix turned to the
+parameters once, for the sigmas.
 
 **Identifiability** (:func:`_identify`): the normal matrix at the identity, scaled per
 unit weight with the rotations times the RMS radius ``L`` of the contact points (1 on
@@ -208,15 +211,21 @@ def _normal_equations(
     (at the identity, ``angles = t = 0``, when ``identity``); the Gauss-Newton step is
     ``H⁻¹ g``.
 
-    In the body frame first (moment ``c = q × u`` and direction ``u`` of every equation,
-    ``u`` fixed in ``{M}``), then to the parameters: ``ω = F dθ`` with the body axes
-    ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``). Every 3×3 product is one stacked plane
-    product (:func:`~correct.solvers.surface_linalg.mm`); at the identity ``R = I`` and
-    ``F`` is a permutation, so the products are skipped (the same numbers).
+    In the body frame first (:func:`_body_blocks`), then to the parameters
+    (:func:`_to_params`).
     """
-    n = angles.shape[1]
     rot, axes = (None, None) if identity else rot_axes(angles)
-    # Body-frame blocks: C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ; gradients gc, gu.
+    return _to_params(_body_blocks(st, rot, t), rot, axes)
+
+
+_Blocks = tuple[F64, F64, F64, F64, F64]
+
+
+def _body_blocks(st: _Stats, rot: F64 | None, t: F64) -> _Blocks:
+    """Body-frame blocks ``C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ`` ``(3, 3, n)`` and
+    gradients ``gc, gu`` ``(3, n)`` at ``(R, t)`` (moment ``c = q × u`` and direction
+    ``u`` of every equation, ``u`` fixed in ``{M}``; ``rot`` None: the identity)."""
+    n = t.shape[1]
     c_mat = np.zeros((3, 3, n))
     d_mat = np.zeros((3, 3, n))
     e_mat = np.zeros((3, 3, n))
@@ -241,7 +250,17 @@ def _normal_equations(
     if st.any_surface:
         _surface_blocks(st, rot, t, c_mat, d_mat, gc, gu)
         e_mat += st.n2
-    # To the parameters: H_θθ = Fᵀ C F, H_θt = Fᵀ D Rᵀ, H_tt = R E Rᵀ; g_θ = Fᵀ gc, g_t = R gu.
+    return c_mat, d_mat, e_mat, gc, gu
+
+
+def _to_params(blocks: _Blocks, rot: F64 | None, axes: F64 | None) -> tuple[F64, F64]:
+    """The body-frame blocks to the parameters: ``ω = F dθ`` with the body axes ``F``,
+    ``dt`` in ``{O}`` (``τ = Rᵀ dt``): ``H_θθ = Fᵀ C F``, ``H_θt = Fᵀ D Rᵀ``,
+    ``H_tt = R E Rᵀ``; ``g_θ = Fᵀ gc``, ``g_t = R gu``. Every 3×3 product is one
+    stacked plane product (:func:`~correct.solvers.surface_linalg.mm`); at the identity
+    ``R = I`` and ``F`` is a permutation, so the products are skipped (the same numbers)."""
+    c_mat, d_mat, e_mat, gc, gu = blocks
+    n = gc.shape[1]
     h = np.empty((6, 6, n))
     g = np.empty((6, n))
     if rot is None or axes is None:
@@ -265,6 +284,33 @@ def _normal_equations(
     return h, g
 
 
+def _body_step(blocks: _Blocks, rot: F64, axes: F64) -> tuple[F64, Bool]:
+    """The Gauss-Newton step in the parameters, solved in the body frame (every parameter
+    free): ``[[C, D], [Dᵀ, E]] (ω, τ) = (gc, gu)``, then ``dt = R τ`` and ``dθ`` from
+    ``ω = Σ_a dθ_a f_a`` — the parameters' step exactly (``J_θ = J_body M`` with ``M``
+    invertible), without turning ``H`` to the parameters. ``(6, n)`` step and the
+    ``(n,)`` singular flags."""
+    c_mat, d_mat, e_mat, gc, gu = blocks
+    n = gc.shape[1]
+    h = np.empty((6, 6, n))
+    h[:3, :3] = c_mat
+    h[:3, 3:] = d_mat
+    h[3:, :3] = d_mat.transpose(1, 0, 2)
+    h[3:, 3:] = e_mat
+    low, singular = cholesky_planes(h)
+    d = cholesky_solve(low, np.concatenate([gc, gu]))
+    wx, wy, wz = d[0], d[1], d[2]
+    # ω = dA f_A + dC f_C + dB f_B, f_A = (cB, 0, sB), f_C = (-cA sB, sA, cA cB), f_B = y.
+    cb, sb, sa = axes[0, 0], axes[0, 2], axes[1, 1]
+    ca = axes[1, 2] * cb - axes[1, 0] * sb
+    step = np.empty((6, n))
+    step[0] = cb * wx + sb * wz
+    step[1] = (cb * wz - sb * wx) / ca
+    step[2] = wy - sa * step[1]
+    step[3:] = rot[:, 0] * d[3] + rot[:, 1] * d[4] + rot[:, 2] * d[5]
+    return step, singular
+
+
 _IDENTITY_AXES = [0, 2, 1]
 
 
@@ -274,11 +320,9 @@ def _surface_blocks(
     """Add the surface points' body-frame blocks and gradients (in place)."""
     if rot is None:
         q = st.mt
-    else:
-        d = st.mt - t[:, None, :]
-        q = rot[0][:, None, :] * d[0]
-        q += rot[1][:, None, :] * d[1]
-        q += rot[2][:, None, :] * d[2]
+    else:  # q = Rᵀ m - Rᵀ t (one fused contraction each: 4x the stacked products)
+        q = np.einsum("jin,jkn->ikn", rot, st.mt)
+        q -= np.einsum("jin,jn->in", rot, t)[:, None, :]
     e = q - st.nt
     e *= st.nn
     r = e[0] + e[1]
@@ -524,7 +568,8 @@ def _lsq_surface(
 
     # ---- identifiability at the identity
     zero = np.zeros((3, n))
-    h, g = _normal_equations(st, zero, zero, identity=True)
+    blocks = _body_blocks(st, None, zero)
+    h, g = _to_params(blocks, None, None)
     radius, centre = _scale(st)
     candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
     if fixed is not None:
@@ -549,20 +594,35 @@ def _lsq_surface(
     held = ~solved | degenerate[None, :]
     angles, t = _start(nom, meas, sig, surf, used)
     x = np.concatenate([np.where(held[:3], 0.0, angles), np.where(held[3:], 0.0, t)])
-    if np.any(x):
-        h, g = _normal_equations(st, x[:3], x[3:])
     singular = np.zeros(n, dtype=bool)
     low: F64 | None = None
-    for _ in range(iterations):
-        low, singular = cholesky_planes(_hold(h, held))
-        step = np.where(held | singular[None, :], 0.0, cholesky_solve(low, g))
-        x = x + step
-        # Converged: the next step is of the order of this one squared (or, with
-        # residuals, this one times their tiny curvature) — below the rounding floor.
-        if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
-            break  # the normal matrix of the last iterate (and its factor) serve the uncertainty
-        h, g = _normal_equations(st, x[:3], x[3:])
-        low = None
+    if not held.any():
+        # Every parameter free: the steps solved in the body frame (:func:`_body_step`),
+        # the normal matrix turned to the parameters once, at the last iterate.
+        rot, axes = rot_axes(x[:3])
+        blocks = _body_blocks(st, rot, x[3:]) if np.any(x) else blocks
+        for _ in range(iterations):
+            step, singular = _body_step(blocks, rot, axes)
+            step = np.where(singular[None, :], 0.0, step)
+            x = x + step
+            if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
+                break
+            rot, axes = rot_axes(x[:3])
+            blocks = _body_blocks(st, rot, x[3:])
+        h, g = _to_params(blocks, rot, axes)
+    else:
+        if np.any(x):
+            h, g = _normal_equations(st, x[:3], x[3:])
+        for _ in range(iterations):
+            low, singular = cholesky_planes(_hold(h, held))
+            step = np.where(held | singular[None, :], 0.0, cholesky_solve(low, g))
+            x = x + step
+            # Converged: the next step is of the order of this one squared (or, with
+            # residuals, this one times their tiny curvature) — below the rounding floor.
+            if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
+                break  # the last iterate's normal matrix (and its factor) serve the sigmas
+            h, g = _normal_equations(st, x[:3], x[3:])
+            low = None
     angles, t = x[:3], x[3:]
     _flag(
         degenerate,
@@ -585,9 +645,11 @@ def _lsq_surface(
     hs = congruent(h, tmat, scale)  # Tᵀ H T, scaled
     # (Tᵀ H T)⁻¹ = T⁻¹ H⁻¹ T⁻ᵀ, T⁻¹ = T with the shift's sign flipped.
     inv_s = congruent_inverse(cov, tmat, 1.0 / scale)
-    keep = ~held[:, None, :] & ~held[None, :, :]
-    hs_held = np.where(keep, hs, 0.0)
-    inv_s = np.where(keep, inv_s, 0.0)
+    hs_held = hs
+    if held.any():
+        keep = ~held[:, None, :] & ~held[None, :, :]
+        hs_held = np.where(keep, hs, 0.0)
+        inv_s = np.where(keep, inv_s, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         condition = np.maximum(
             _largest_eigenvalue(hs_held, ~held) * _largest_eigenvalue(inv_s, ~held), 1.0
@@ -624,16 +686,12 @@ def _assemble(
     t = np.where(bad, np.nan, np.where(solved[3:], t, 0.0))
     # ``rot`` is at the iterate, whose held angles are 0: the rotation of ``angles``.
     rot = np.where(bad, np.nan, rot)
-    fitted = rot[:, 0][:, None] * st.nt[0]
-    fitted += rot[:, 1][:, None] * st.nt[1]
-    fitted += rot[:, 2][:, None] * st.nt[2]
+    fitted = np.einsum("ijn,jkn->ikn", rot, st.nt)
     fitted += t[:, None]
     residual = st.mt - fitted
     # A surface point: the signed distance along the fitted normal R n, and the foot of
     # the measured point on the fitted face.
-    rn = rot[:, 0][:, None] * st.nn[0]
-    rn += rot[:, 1][:, None] * st.nn[1]
-    rn += rot[:, 2][:, None] * st.nn[2]
+    rn = np.einsum("ijn,jkn->ikn", rot, st.nn)
     dist = np.sum(residual * rn, axis=0)
     residual = np.where(st.surf[None], dist[None] * rn, residual)
     fitted = st.mt - residual
