@@ -96,7 +96,12 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--config", type=Path, metavar="FILE.toml", help="solver and tolerances")
     run.add_argument("--no-recording", action="store_true", help="skip the .rrd")
     run.add_argument(
-        "--jobs", "-j", type=int, metavar="N", help="parallel logs (default: the core count)"
+        "--jobs",
+        "-j",
+        type=int,
+        metavar="N",
+        help="cores to use (default: all): parallel logs, and with fewer logs than N a log"
+        " gets the spare cores (segments read on one, corrected and written on another)",
     )
     run.add_argument(
         "--force", action="store_true", help="reprocess logs already in the store as configured"

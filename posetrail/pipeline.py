@@ -6,9 +6,12 @@ import hashlib
 import json
 import logging
 import os
+import sys
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 import pyarrow as pa
@@ -109,6 +112,50 @@ def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
     return pa.concat_tables(tables) if tables else schema.empty_table()
 
 
+_T = TypeVar("_T")
+
+# The GIL switch interval while a log runs on two threads. Both threads run many short
+# numpy / pyarrow calls between stretches of Python; at CPython's default (5 ms) a
+# thread that gave the GIL up for a kernel waits up to that long to get it back, and
+# the 8-hour shift then ran no faster on two threads than on one (best of 3: 5.9 s
+# against 5.5 s); at 1 ms, 4.3 s.
+_SWITCH_INTERVAL_S = 0.001
+
+
+class _Lane:
+    """Calls run one after the other in submission order: inline (``background``
+    false: the call runs before ``submit`` returns and its exception propagates from
+    there, exactly as a plain call), or on one background thread, so that the caller
+    goes on (reading the next segment) meanwhile. numpy's and pyarrow's heavy kernels
+    (matrix products, Parquet encoding and writes, fsync) release the GIL; the two
+    threads then use two cores. The process's GIL switch interval is lowered to
+    ``_SWITCH_INTERVAL_S`` while the thread runs, then restored."""
+
+    def __init__(self, background: bool) -> None:
+        self._pool = (
+            ThreadPoolExecutor(max_workers=1, thread_name_prefix="posetrail-log")
+            if background
+            else None
+        )
+        self._switch = sys.getswitchinterval()
+        if background:
+            sys.setswitchinterval(min(self._switch, _SWITCH_INTERVAL_S))
+
+    def submit(self, fn: Callable[..., _T], *args: Any) -> Future[_T]:
+        if self._pool is not None:
+            return self._pool.submit(fn, *args)
+        done: Future[_T] = Future()
+        done.set_result(fn(*args))
+        return done
+
+    def close(self, *, cancel: bool) -> None:
+        """Wait for the calls submitted (all of them, or on ``cancel`` the one that
+        is running): nothing writes into the transaction once it is left."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=cancel)
+            sys.setswitchinterval(self._switch)
+
+
 def process_log(
     source: Path,
     out_dir: Path | str,
@@ -122,6 +169,7 @@ def process_log(
     segment_rows: int | None = SEGMENT_ROWS,
     mapping: LogMapping | None = None,
     source_sha256: str | None = None,
+    workers: int = 1,
 ) -> LogOutcome:
     """Ingest, correct and store one log as one commit; its recording goes with it.
 
@@ -138,6 +186,9 @@ def process_log(
     own channels, TF frames and nominal geometry (``[frames]``, ``[[channels]]``,
     ``[programs.*]`` of the configuration file). ``source_sha256`` is the digest of
     ``source`` when the caller has it (a batch hashes every log first): not read twice.
+    ``workers`` is the cores the log may use: with two or more, a segment is corrected
+    and written on a second thread while the next one is read (the store gets the
+    same bytes); more than two give nothing more yet, the reading being one thread.
     """
     from correct import CorrectResult, correct_log
     from correct import schema as out
@@ -159,6 +210,10 @@ def process_log(
     }
     store = open_store(out_dir)
     rrd: Path | None = None
+    # With spare cores, segment k is corrected and written on a background thread
+    # while this one reads segment k + 1. The segments are the same (cut by the
+    # reader) and the transaction gets the same tables in the same order, from one
+    # thread at a time, so the store holds the same bytes as with ``workers=1``.
     with store.transaction(
         sha,
         metadata=meta,
@@ -172,26 +227,47 @@ def process_log(
         display: list[pa.Table] = []
         resolved: list[pa.Table] = []
         warnings: list[str] = []
-        seq0 = 0
-        for k, segment in enumerate(reader.segments()):
-            tables = dict(segment)
-            for role, seen in state.items():  # programs and calibrations stay in force
-                seen.append(segment[role])
-                tables[role] = pa.concat_tables(seen)
+        seq0 = [0]
+
+        def correct_segment(tables: dict[Role, pa.Table]) -> pa.Table:
+            """Correct one segment, keep its per-part tables; its executed path."""
             if extra_programs is not None:  # nominal programs from RAPID / KRL files
                 tables, got = merge_programs(tables, extra_programs, provenance)
                 resolved.append(got)
             result = correct_log(tables, provenance, config)
-            parts = _shift_seq(result.parts, seq0)
+            del tables
             for dataset, pieces in kept.items():
-                pieces.append(_shift_seq(getattr(result, dataset), seq0))
-            path = _shift_seq(result.path, seq0)
-            tx.add_table("path", path, parts=parts, piece=k)
+                pieces.append(_shift_seq(getattr(result, dataset), seq0[0]))
+            path = _shift_seq(result.path, seq0[0])
             if recording:
                 display.append(_decimate(path, DISPLAY_POINTS_PER_PART))
             warnings.extend(result.warnings)
-            seq0 += parts.num_rows
-            del result, path, tables, segment
+            seq0[0] += result.parts.num_rows
+            return path
+
+        def write_segment(k: int, path: Future[pa.Table]) -> None:
+            tx.add_table("path", path.result(), parts=kept["parts"][k], piece=k)
+
+        written: Future[None] | None = None
+        lane = _Lane(background=workers > 1)
+        try:
+            for k, segment in enumerate(reader.segments()):
+                tables = dict(segment)
+                for role, seen in state.items():  # programs and calibrations stay in force
+                    seen.append(segment[role])
+                    tables[role] = pa.concat_tables(seen)
+                del segment
+                if written is not None:  # one segment in flight: memory stays bounded
+                    written.result()
+                corrected: Future[pa.Table] = lane.submit(correct_segment, tables)
+                written = lane.submit(write_segment, k, corrected)
+                del tables
+            if written is not None:
+                written.result()
+        finally:
+            lane.close(cancel=True)
+        # The rest as with one core: the recording running beside the last Parquet
+        # writes was measured slower (rerun's own threads), not faster.
         report = reader.report
         assert report is not None
         combined = CorrectResult(

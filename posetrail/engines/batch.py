@@ -137,6 +137,11 @@ def run_batch(
             err.write(f"posetrail: error: {summary.error}\n")
 
     pending = [tasks[i] for i in todo]
+    if opts.engine == "local" and 0 < len(pending) < jobs:
+        # Fewer logs than jobs: each log gets the spare cores (its segments are then
+        # read on one thread, corrected and written on another).
+        share = jobs // len(pending)
+        pending = [replace(t, workers=share) for t in pending]
     try:
         if not pending:
             ran: list[LogSummary] = []

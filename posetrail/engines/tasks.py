@@ -66,6 +66,9 @@ class Task:
     force: bool = False
     options: Mapping[str, Any] = field(default_factory=dict)
     sha256: str | None = None  # when the driver already hashed it
+    # Cores this log may use (``process_log(workers=...)``): more than one when a batch
+    # has fewer logs than jobs. Not in the run key: it never changes a result.
+    workers: int = 1
 
 
 @dataclass(frozen=True)
@@ -141,6 +144,7 @@ def process_one(task: Task) -> LogSummary:
                 run_key=task.run_key,
                 skip_if_current=not task.force,
                 source_sha256=sha,
+                workers=task.workers,
                 **task.options,
             )
     except UnreadableLogError as exc:  # name the input as given, not a temporary copy

@@ -1,0 +1,126 @@
+"""One log given several cores (``process_log(workers=...)``, ``posetrail run --jobs``):
+its segments are read on one thread and corrected and written on another, and the
+store holds the same bytes as a single-core run."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import correct
+import posetrail.engines.tasks as tasks
+from correct import CorrectConfig
+from ingest.reader import LogReader
+from posetrail.cli import main
+from posetrail.pipeline import process_log
+from posetrail.store import open_store
+from tests.store.test_store import snapshot, write_shift
+
+SEGMENT_ROWS = 4_000
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = write_shift(tmp_path_factory.mktemp("jobs") / "shift.mcap", parts=16, seed=5)
+    reader = LogReader(path, segment_rows=SEGMENT_ROWS)
+    assert sum(1 for _ in reader.segments()) >= 4  # several segments in flight
+    return path
+
+
+def _data(store: Path) -> dict[str, str]:
+    """Every Parquet file's bytes (by hash) and every commit marker (its file lists in
+    staging order) of a store; the recording compared apart."""
+    return {k: v for k, v in snapshot(store).items() if not k.endswith(".rrd")}
+
+
+@pytest.mark.parametrize("recording", [False, True])
+def test_workers_write_the_same_store(log: Path, tmp_path: Path, recording: bool) -> None:
+    snaps, outcomes = [], []
+    switch = sys.getswitchinterval()
+    for workers in (1, 2, 3):
+        store = tmp_path / f"w{workers}"
+        outcomes.append(
+            process_log(
+                log,
+                store,
+                CorrectConfig(),
+                recording=recording,
+                segment_rows=SEGMENT_ROWS,
+                workers=workers,
+            )
+        )
+        snaps.append(_data(store))
+        assert sys.getswitchinterval() == switch  # lowered for the run only
+    assert any(k.endswith(".parquet") and "part-3" in k for k in snaps[0])  # pieces
+    assert snaps[1] == snaps[0]
+    assert snaps[2] == snaps[0]
+    for outcome in outcomes[1:]:
+        assert outcome.result.parts.equals(outcomes[0].result.parts)
+        assert outcome.result.path.equals(outcomes[0].result.path)
+        assert outcome.result.warnings == outcomes[0].result.warnings
+        assert outcome.status_counts == outcomes[0].status_counts
+        assert (outcome.recording is None) == (not recording)
+
+
+def test_a_failing_segment_fails_the_log_and_commits_nothing(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = correct.correct_log
+    calls = []
+
+    def flaky(*args: Any, **kwargs: Any) -> Any:
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("segment 2 broke")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(correct, "correct_log", flaky)
+    switch = sys.getswitchinterval()
+    store = tmp_path / "store"
+    with pytest.raises(RuntimeError, match="segment 2 broke"):
+        process_log(log, store, CorrectConfig(), segment_rows=SEGMENT_ROWS, workers=2)
+    assert len(calls) == 3  # nothing corrected after the failure
+    assert sys.getswitchinterval() == switch
+    assert not list(store.glob("_commits/*"))
+    assert not list(store.rglob("*.parquet"))
+    monkeypatch.setattr(correct, "correct_log", real)
+    process_log(log, store, CorrectConfig(), segment_rows=SEGMENT_ROWS, workers=2)
+    assert open_store(store).manifest(LogReader(log).sha256) is not None
+
+
+def _run_cli(log: Path, store: Path, jobs: int, *more: Path) -> None:
+    args = ["run", str(log), *map(str, more), "--out", str(store), "--jobs", str(jobs)]
+    assert main([*args, "--no-progress", "--no-recording"]) == 0
+
+
+def test_run_gives_one_log_the_spare_cores(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    seen: list[int] = []
+    real = tasks.process_log
+
+    def spy(*args: Any, **kwargs: Any) -> Any:
+        seen.append(kwargs["workers"])
+        return real(*args, segment_rows=SEGMENT_ROWS, **kwargs)
+
+    monkeypatch.setattr(tasks, "process_log", spy)
+    _run_cli(log, tmp_path / "j1", 1)
+    _run_cli(log, tmp_path / "j2", 2)
+    _run_cli(log, tmp_path / "j4", 4)
+    assert seen == [1, 2, 4]
+    assert _data(tmp_path / "j2") == _data(tmp_path / "j1")
+    assert _data(tmp_path / "j4") == _data(tmp_path / "j1")
+    # A rerun with other jobs finds the log current: workers is not in the run key.
+    _run_cli(log, tmp_path / "j1", 2)
+    assert seen == [1, 2, 4]
+
+
+def test_run_with_fewer_logs_than_jobs_shares_the_cores(tmp_path: Path) -> None:
+    other = write_shift(tmp_path / "logs" / "b.mcap", parts=3, seed=6)
+    first = write_shift(tmp_path / "logs" / "a.mcap", parts=3, seed=7)
+    _run_cli(first, tmp_path / "j1", 1, other)
+    _run_cli(first, tmp_path / "j4", 4, other)  # two spawn workers, two cores each
+    assert _data(tmp_path / "j4") == _data(tmp_path / "j1")
