@@ -29,6 +29,7 @@ import sys
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -96,10 +97,10 @@ def _vm_hwm_kib(pid: int) -> int:
     return 0
 
 
-def timed(cmd: list[str]) -> tuple[float, float, str]:
+def timed(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
     """Wall seconds, peak RSS (MiB) and stdout of one child process."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     hwm = 0
     done = threading.Event()
 
@@ -131,23 +132,42 @@ def _chunks(rrd: Path) -> int:
     return int(m.group(1).replace(" ", "")) if m else -1
 
 
-def measure(log: Path, root: Path, repeat: int) -> dict[str, float]:
+@dataclass(frozen=True)
+class Build:
+    """A posetrail to time: this checkout (``tree`` None: the installed command) or
+    another source tree (``python -m posetrail`` with the tree first on the path)."""
+
+    label: str
+    jobs: int
+    tree: Path | None = None
+
+    def command(self, log: Path, store: Path) -> tuple[list[str], dict[str, str] | None]:
+        tail = ["run", str(log), "--no-progress", "--jobs", str(self.jobs), "--out", str(store)]
+        if self.tree is None:
+            return [str(POSETRAIL), *tail], None
+        env = dict(os.environ, PYTHONPATH=str(self.tree))
+        return [sys.executable, "-m", "posetrail", *tail], env
+
+
+def measure(log: Path, root: Path, repeat: int, builds: list[Build]) -> dict[str, float]:
     """Best of ``repeat`` of each command, interleaved; peak RSS of the best run."""
     best: dict[str, tuple[float, float]] = {}
     chunks = -1
     for _ in range(repeat):
-        run = [str(POSETRAIL), "run", str(log), "--no-progress", "--jobs", "1", "--out"]
-        for name, cmd in (
-            ("convert", [str(RERUN), "mcap", "convert", str(log), "-o", str(root / "c.rrd")]),
-            ("run", [*run, str(root / "s1")]),
-            ("bare", [*run, str(root / "s2"), "--no-recording"]),
-        ):
+        cmds: list[tuple[str, list[str], dict[str, str] | None]] = [
+            ("convert", [str(RERUN), "mcap", "convert", str(log), "-o", str(root / "c.rrd")], None)
+        ]
+        for i, b in enumerate(builds):
+            run, env = b.command(log, root / "s1")
+            bare, _ = b.command(log, root / "s2")
+            cmds += [(f"run{i}", run, env), (f"bare{i}", [*bare, "--no-recording"], env)]
+        for name, cmd, env in cmds:
             for store in ("s1", "s2"):
                 shutil.rmtree(root / store, ignore_errors=True)
-            seconds, rss, _ = timed(cmd)
+            seconds, rss, _ = timed(cmd, env)
             if name not in best or seconds < best[name][0]:
                 best[name] = (seconds, rss)
-            if name == "run":
+            if name == "run0":
                 (rrd,) = (root / "s1" / "recordings").glob("*.rrd")
                 chunks = _chunks(rrd)
     out = {f"{k}_s": v[0] for k, v in best.items()} | {f"{k}_mib": v[1] for k, v in best.items()}
@@ -177,6 +197,17 @@ def main() -> int:
     ap.add_argument("--hours", type=float, default=8.0)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--keep", type=Path, help="keep the logs in this directory (reused)")
+    ap.add_argument("--shifts", nargs="+", choices=("short", "hours"), default=["short", "hours"])
+    ap.add_argument(
+        "--jobs", type=int, nargs="+", default=[1], help="`run --jobs` values to time (each)"
+    )
+    ap.add_argument("--tree", type=Path, help="time this source tree, not the installed posetrail")
+    ap.add_argument(
+        "--before",
+        type=Path,
+        metavar="TREE",
+        help="also time this source tree (e.g. `git archive` of an earlier commit), first --jobs",
+    )
     ap.add_argument("--no-record", action="store_true", help="print, do not write RESULTS.md")
     ap.add_argument("--write", nargs=3, metavar=("KIND", "ARG", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -188,7 +219,10 @@ def main() -> int:
             write_hours(Path(path), float(arg))
         return 0
 
-    rows = []
+    builds = [Build(f"--jobs {j}", j, args.tree) for j in args.jobs]
+    if args.before is not None:
+        builds = [Build(f"before, --jobs {args.jobs[0]}", args.jobs[0], args.before), *builds]
+    rows, ab = [], []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         logs_dir = args.keep or root
@@ -200,6 +234,8 @@ def main() -> int:
              logs_dir / f"shift-{args.hours:g}h.mcap"),
         )  # fmt: skip
         for label, kind, arg, log in shifts:
+            if kind not in args.shifts:
+                continue
             gen_s = 0.0
             if not log.exists():
                 t0 = time.perf_counter()
@@ -210,21 +246,31 @@ def main() -> int:
                 )  # fmt: skip
                 gen_s = time.perf_counter() - t0
             messages, parts = _info(log)
-            m = measure(log, root, args.repeat)
+            m = measure(log, root, args.repeat, builds)
             conv = m["convert_s"]
+            main_i = len(builds) - len(args.jobs)  # the first build of this checkout
             rows.append(
                 f"| {label} | {parts} | {messages / 1e6:.2f}M | "
                 f"{log.stat().st_size / 2**20:.1f} MiB | {conv:.2f} s |"
-                f" {m['run_s']:.2f} s ({m['run_s'] / conv:.2f}×) |"
-                f" {m['bare_s']:.2f} s ({m['bare_s'] / conv:.2f}×) |"
-                f" {m['run_mib']:.0f} / {m['bare_mib']:.0f} MiB | {m['convert_mib']:.0f} MiB |"
-                f" {int(m['chunks'])} |"
+                f" {m[f'run{main_i}_s']:.2f} s ({m[f'run{main_i}_s'] / conv:.2f}×) |"
+                f" {m[f'bare{main_i}_s']:.2f} s ({m[f'bare{main_i}_s'] / conv:.2f}×) |"
+                f" {m[f'run{main_i}_mib']:.0f} / {m[f'bare{main_i}_mib']:.0f} MiB |"
+                f" {m['convert_mib']:.0f} MiB | {int(m['chunks'])} |"
             )
             print(rows[-1] + (f"  (written in {gen_s:.0f} s)" if gen_s else ""), flush=True)
+            for i, b in enumerate(builds):
+                ab.append(
+                    f"| {label} | {b.label} | {conv:.2f} s |"
+                    f" {m[f'run{i}_s']:.2f} s ({m[f'run{i}_s'] / conv:.2f}×) |"
+                    f" {m[f'bare{i}_s']:.2f} s ({m[f'bare{i}_s'] / conv:.2f}×) |"
+                    f" {m[f'run{i}_mib']:.0f} / {m[f'bare{i}_mib']:.0f} MiB |"
+                )
+                print(ab[-1], flush=True)
     body = [
         f"Machine: {machine()}.",
         "",
-        "One log, one process each (`posetrail run LOG --out STORE --jobs 1 --no-progress`,",
+        f"One log, one process each (`posetrail run LOG --out STORE --jobs {args.jobs[0]}"
+        " --no-progress`,",
         "through the real CLI, start-up included), against `rerun mcap convert LOG -o OUT` of",
         f"the same file in the same run; best of {args.repeat}, interleaved. Peak RSS: the",
         "child's VmHWM (polled) / ru_maxrss, whichever is larger. `chunks`: the recording's",
@@ -237,6 +283,18 @@ def main() -> int:
         "|---|---|---|---|---|---|---|---|---|---|",
         *rows,
     ]
+    if len(builds) > 1:
+        before = f"`before`: the source tree {args.before}" if args.before else "this checkout"
+        body += [
+            "",
+            f"Every build and `--jobs` in the same run, interleaved, best of {args.repeat}"
+            f" ({before}):",
+            "",
+            "| shift | build | `rerun mcap convert` | run | run, no recording"
+            " | peak RSS (run / no rec.) |",
+            "|---|---|---|---|---|---|",
+            *ab,
+        ]
     if not args.no_record:
         record("Whole runs (bench/run.py)", "\n".join(body))
     return 0
