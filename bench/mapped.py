@@ -53,7 +53,8 @@ def main() -> int:
     native = root / f"native-{args.hours:g}h.mcap"
     cell_dir = root / f"cell-{args.hours:g}h"
     t0 = time.perf_counter()
-    if not native.exists() or not (cell_dir / "cell.mcap").exists():
+    reused = native.exists() and (cell_dir / "cell.mcap").exists()
+    if not reused:
         shift = simulate_shift(
             SimConfig(n_parts=int(PARTS_PER_HOUR * args.hours), seed=1, relog_program=False)
         )
@@ -74,7 +75,8 @@ def main() -> int:
     body = (
         f"Machine: {machine()}\n\n"
         f"A {args.hours:g}-hour simulated shift ({int(PARTS_PER_HOUR * args.hours)} parts),"
-        f" written natively and as a ROS 2 cell log (logs written in {written:.0f} s);"
+        f" written natively and as a ROS 2 cell log"
+        f" ({'logs reused from --keep' if reused else f'logs written in {written:.0f} s'});"
         f" `read_log`, best of {args.repeat}, one core.\n\n"
         "| log | size | messages | TCP rows | read_log | vs native |\n|---|---|---|---|---|---|\n"
         f"| native (PoseStamped TCP) | {mib[0]:.0f} MiB | {res_n.report.messages_read} |"
