@@ -17,6 +17,7 @@ regular. Whatever is not regular is left to the caller.
 
 from __future__ import annotations
 
+import functools
 import re
 from typing import NamedTuple
 
@@ -141,8 +142,13 @@ def template(payload: bytes) -> Template | None:
     )
 
 
-_WORD_MASK = np.array([0, 0xFF, 0xFFFF, 0xFFFFFF, 0xFFFFFFFF], dtype=np.uint32)
-_PAD = 32  # bytes a scan may read past a payload's end
+_PAD = 64  # a buffer shorter than this is padded (the word views need 8 bytes)
+_ALL = (1 << 64) - 1
+# String views of numbers: by width (13 = longer than 12, stored by offset), the mask of
+# the first four bytes, and the shift that takes bytes 4.. of the inline value from the
+# 8-byte word ending at the value's end (64: none; numpy shifts by 64 to 0).
+_FIRST = np.array([(1 << 8 * min(w, 4)) - 1 for w in range(14)], dtype=np.uint64)
+_SHIFT = np.array([8 * (12 - w) if 4 < w <= 12 else 64 for w in range(14)], dtype=np.uint64)
 
 
 def _u64(buf: U8) -> npt.NDArray[np.uint64]:
@@ -150,50 +156,91 @@ def _u64(buf: U8) -> npt.NDArray[np.uint64]:
     return np.ndarray(shape=(buf.size - 7,), dtype="<u8", buffer=buf, strides=(1,))
 
 
-def _u32(buf: U8) -> npt.NDArray[np.uint32]:
-    return np.ndarray(shape=(buf.size - 3,), dtype="<u4", buffer=buf, strides=(1,))
+class _Plan(NamedTuple):
+    """What a template's scan needs as arrays: per value (byte order) its colon and gap,
+    the literal lengths, the 16-byte windows that cover the literals (which literal,
+    offset from its start, masks and expected words), where in them each value's first
+    four bytes and last byte are, and the rows of the numbers (sec, nsec, x … qw) and
+    of the frame id."""
+
+    after: npt.NDArray[np.int64]
+    gap1: npt.NDArray[np.int64]
+    litlen: npt.NDArray[np.int64]
+    wlit: npt.NDArray[np.int64]
+    woff: npt.NDArray[np.int64]
+    wmask: npt.NDArray[np.uint64]  # (windows, 2)
+    want: npt.NDArray[np.uint64]
+    head: npt.NDArray[np.int64]  # window whose bytes 12..15 are value j's first four
+    last: npt.NDArray[np.int64]  # window, half and shift of value j's last byte
+    last_half: npt.NDArray[np.int64]
+    last_shift: npt.NDArray[np.uint64]
+    nums: npt.NDArray[np.int64]
+    frame: int
 
 
-def _literal_ok(w64: npt.NDArray[np.uint64], at: I64, lit: bytes) -> Mask:
-    """``buf[at : at + len(lit)] == lit`` for every offset, 8 bytes at a time."""
-    ok = np.ones(at.size, dtype=bool)
-    for k in range(0, len(lit), 8):
-        part = lit[k : k + 8]
-        word = int.from_bytes(part.ljust(8, b"\0"), "little")
-        got = w64[at + k]
-        if len(part) < 8:
-            got = got & np.uint64((1 << (8 * len(part))) - 1)
-        ok &= got == np.uint64(word)
-    return ok
+@functools.lru_cache(maxsize=64)
+def _plan(tpl: Template) -> _Plan:
+    """Literal j is read with the byte before it (value j - 1's last) and the four after
+    it (value j's first): 16-byte windows from that range's start, the last one ending
+    at its end. Every window of a candidate whose values have widths >= 0 lies inside
+    the buffer (the first literal is at least 13 bytes: ``{"frame_id":"``)."""
+    wlit: list[int] = []
+    woff: list[int] = []
+    masks: list[bytes] = []
+    wants: list[bytes] = []
+    head: list[int] = []
+    last: list[tuple[int, int]] = []
+    nv = len(tpl.lits) - 1
+    for j, lit in enumerate(tpl.lits):
+        n = len(lit)
+        lo, hi = (-1 if j else 0), (n + 4 if j < nv else n)
+        offs = [*range(lo, hi - 16, 16), hi - 16]
+        for o in offs:
+            rel = range(o, o + 16)
+            masks.append(bytes(255 if 0 <= r < n else 0 for r in rel))
+            wants.append(bytes(lit[r] if 0 <= r < n else 0 for r in rel))
+            wlit.append(j)
+            woff.append(o)
+        if j:
+            last.append((len(wlit) - len(offs), -1 - offs[0]))
+        if j < nv:
+            head.append(len(wlit) - 1)
 
+    def words(rows: list[bytes]) -> npt.NDArray[np.uint64]:
+        return np.frombuffer(b"".join(rows), dtype="<u8").reshape(-1, 2).astype(np.uint64)
 
-def _views(w32: npt.NDArray[np.uint32], data: pa.Buffer, starts: I64, widths: I64) -> pa.Array:
-    """``buf[s : s + w]`` as a string view array over ``data`` (the buffer): values of
-    up to 12 bytes inline, longer ones by offset."""
-    m = starts.size
-    v = np.empty((m, 4), dtype="<u4")
-    v[:, 0] = widths
-    long = widths > 12
-    for k in range(3):
-        word = w32[starts + 4 * k] & _WORD_MASK[np.minimum(np.maximum(widths - 4 * k, 0), 4)]
-        if k == 0:
-            v[:, 1] = word
-        else:
-            v[:, k + 1] = np.where(long, 0 if k == 1 else starts, word)
-    return pa.Array.from_buffers(pa.string_view(), m, [None, pa.py_buffer(v), data])
+    slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
+    return _Plan(
+        np.asarray(tpl.after_colon, dtype=np.int64),
+        np.asarray(tpl.gap, dtype=np.int64) + 1,
+        np.asarray([len(x) for x in tpl.lits], dtype=np.int64),
+        np.asarray(wlit, dtype=np.int64),
+        np.asarray(woff, dtype=np.int64),
+        words(masks),
+        words(wants),
+        np.asarray(head, dtype=np.int64),
+        np.asarray([w for w, _ in last], dtype=np.int64),
+        np.asarray([q // 8 for _, q in last], dtype=np.int64),
+        np.asarray([8 * (q % 8) for _, q in last], dtype=np.uint64),
+        np.asarray([slot[i] for i in (*_INTS, *_FLOATS)], dtype=np.int64),
+        slot[_FRAME],
+    )
 
 
 def _cast(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
     """``arr`` cast to ``kind``; elements Arrow rejects are found by halving, marked
     False in ``ok`` and given 0."""
+    dtype = np.int64 if pa.types.is_integer(kind) else np.float64
     try:
-        return np.asarray(pc.cast(arr, kind).to_numpy(zero_copy_only=False))
+        got = pc.cast(arr, kind)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         pass
+    else:  # no nulls: the values buffer as it is (to_numpy would import pandas)
+        return np.frombuffer(got.buffers()[1], dtype=dtype, count=len(got), offset=got.offset * 8)
     n = len(arr)
     if n == 1:
         ok[0] = False
-        return np.zeros(1, dtype=np.int64 if pa.types.is_integer(kind) else np.float64)
+        return np.zeros(1, dtype=dtype)
     h = n // 2
     return np.concatenate([_cast(arr.slice(0, h), kind, ok[:h]), _cast(arr.slice(h), kind, ok[h:])])
 
@@ -206,25 +253,62 @@ def _special(buf: U8, starts: I64, widths: I64) -> Mask:
     return out
 
 
-def _number_ok(
-    buf: U8, w32: npt.NDArray[np.uint32], starts: I64, widths: I64, integer: bool
+def _numbers_ok(
+    buf: U8, starts: I64, widths: I64, head: npt.NDArray[np.uint64], last: npt.NDArray[np.uint64]
 ) -> Mask:
-    """The checks that, with Arrow accepting the span, make it a JSON number: an
-    optional minus, a digit, no leading zero, a digit last (``NaN``/``Infinity`` for
-    floats); ``.e`` and ``.E`` are looked for in the whole buffer by the caller."""
-    head = w32[starts]
-    b0, b1, b2 = head & 0xFF, (head >> 8) & 0xFF, (head >> 16) & 0xFF
-    neg = b0 == 45
-    d0 = np.where(neg, b1, b0)
-    d1 = np.where(neg, b2, b1)
+    """(9, m) spans of sec, nsec, x … qw (``head`` their first four bytes, ``last``
+    their last byte): the checks that, with Arrow accepting the span, make it a JSON
+    number: an optional minus, a digit, no leading zero, a digit last
+    (``NaN``/``Infinity`` for the floats); ``.e`` and ``.E`` are looked for in the whole
+    buffer by the caller."""
+    neg = (head & 0xFF) == 45
+    h = np.where(neg, head >> 8, head)
+    d0 = h & 0xFF
     body = widths - neg
-    ok: Mask = (body >= 1) & _DIGIT[d0] & _DIGIT[buf[starts + widths - 1]]
+    ok: Mask = (body >= 1) & (d0 - 48 < 10) & (last - 48 < 10)
     lead0 = (d0 == 48) & (body > 1)
-    ok &= ~lead0 if integer else ~(lead0 & ~((d1 == 46) | (d1 == 69) | (d1 == 101)))
-    if not integer and not ok.all():
-        bad = np.flatnonzero(~ok)
-        ok[bad] = _special(buf, starts[bad], widths[bad])
-    return ok
+    ok[: len(_INTS)] &= ~lead0[: len(_INTS)]
+    d1 = (h[len(_INTS) :] >> 8) & 0xFF
+    ok[len(_INTS) :] &= ~(lead0[len(_INTS) :] & ~((d1 == 46) | ((d1 | 32) == 101)))
+    fl = ok[len(_INTS) :]
+    if not fl.all():
+        bad = np.nonzero(~fl)
+        fl[bad] = _special(buf, starts[len(_INTS) :][bad], widths[len(_INTS) :][bad])
+    return np.asarray(ok.all(axis=0), dtype=bool)
+
+
+def _views(
+    data: pa.Buffer,
+    starts: I64,
+    widths: I64,
+    head: npt.NDArray[np.uint64],
+    tail: npt.NDArray[np.uint64],
+) -> pa.Array:
+    """``buf[s : s + w]`` as a string view array over ``data`` (the buffer): values of
+    up to 12 bytes inline (from their first four bytes and the word ending at their
+    end), longer ones by offset."""
+    wc = np.minimum(widths, 13)
+    v = np.empty((starts.size, 4), dtype=np.uint32)
+    v[:, 0] = widths
+    v[:, 1] = head & _FIRST[wc]
+    # bytes 4..11 inline, or buffer 0 and the offset
+    v.view(np.uint64)[:, 1] = np.where(
+        widths > 12, starts.view(np.uint64) << np.uint64(32), tail >> _SHIFT[wc]
+    )
+    return pa.Array.from_buffers(pa.string_view(), starts.size, [None, pa.py_buffer(v), data])
+
+
+def _dot_e(buf: U8) -> I64:
+    """Where ``.e`` or ``.E`` starts in the buffer (Arrow takes ``1.e5``, JSON does not),
+    by 2-byte words at even and at odd offsets."""
+    size = buf.size
+    even = buf[: size & ~1].view("<u2")
+    odd = buf[1 : 1 + ((size - 1) & ~1)].view("<u2")
+    he = (even | 0x2000) == 0x652E
+    ho = (odd | 0x2000) == 0x652E
+    if not (he.any() or ho.any()):
+        return np.empty(0, dtype=np.int64)
+    return np.concatenate([2 * np.flatnonzero(he), 2 * np.flatnonzero(ho) + 1])
 
 
 def scan(
@@ -233,88 +317,118 @@ def scan(
     """The regular payloads of a piece (mask), and their sec, nsec, frame ids and
     (m, 7) values (x y z qx qy qz qw), in message order."""
     n = starts.size
-    ends = starts + lengths
-    if n and int(ends.max()) + _PAD > buf.size:  # word reads past the last payload
+    regular = np.zeros(n, dtype=bool)
+    if buf.size < _PAD:
         buf = np.concatenate([buf, np.zeros(_PAD, dtype=np.uint8)])
-    w64, w32 = _u64(buf), _u32(buf)
+    plan = _plan(tpl)
+    ends = starts + lengths
+    w64 = _u64(buf)
+    w128 = np.ndarray(shape=(buf.size - 15,), dtype="V16", buffer=buf, strides=(1,))
     colon = np.flatnonzero(buf == _COLON)
     lo = np.searchsorted(colon, starts)
     idx = np.flatnonzero(np.searchsorted(colon, ends) - lo == tpl.colons)
-    lits = tpl.lits
     s0, e0 = starts[idx], ends[idx]
-    c = colon[lo[idx][:, None] + np.asarray(tpl.after_colon)[None, :]]
-    vstart = c + 1 + np.asarray(tpl.gap)[None, :]
-    vend = np.empty_like(vstart)  # value j ends where literal j + 1 begins
-    vend[:, :-1] = vstart[:, 1:] - np.asarray([len(x) for x in lits[1:-1]])[None, :]
-    vend[:, -1] = e0 - len(lits[-1])
-    width = vend - vstart
-    good = (vstart[:, 0] - s0 == len(lits[0])) & (width >= 0).all(axis=1)
-    for j, lit in enumerate(lits):
-        if lit:
-            good &= _literal_ok(w64, np.where(good, s0 if j == 0 else vend[:, j - 1], 0), lit)
+    # (10, k): value j of every candidate, in byte order
+    vstart = colon[plan.after[:, None] + lo[idx][None, :]] + plan.gap1[:, None]
+    lstart = np.empty((len(tpl.lits), idx.size), dtype=np.int64)  # literal j's start
+    lstart[0] = s0
+    lstart[1:-1] = vstart[1:] - plan.litlen[1:-1, None]
+    lstart[-1] = e0 - plan.litlen[-1]
+    width = lstart[1:] - vstart  # value j ends where literal j + 1 begins
+    good = (vstart[0] - s0 == plan.litlen[0]) & (width >= 0).all(axis=0)
+    if not good.all():  # the windows of the others now lie inside the buffer
+        keep = np.flatnonzero(good)
+        idx, s0, e0, vstart, lstart, width = (
+            idx[keep],
+            s0[keep],
+            e0[keep],
+            vstart[:, keep],
+            lstart[:, keep],
+            width[:, keep],
+        )
+    k = idx.size
+    at = lstart[plan.wlit]
+    at += plan.woff[:, None]
+    np.minimum(at, w128.size - 1, out=at)  # a last value of width 0 at the buffer's end
+    got = w128[at].view("<u8").reshape(-1, k, 2)
+    lo_w, hi_w = got[:, :, 0], got[:, :, 1]
+    good = ((lo_w & plan.wmask[:, 0, None]) == plan.want[:, 0, None]).all(axis=0)
+    good &= ((hi_w & plan.wmask[:, 1, None]) == plan.want[:, 1, None]).all(axis=0)
+    head = hi_w[plan.head] >> np.uint64(32)
+    last = got[plan.last[:, None], np.arange(k)[None, :], plan.last_half[:, None]]
+    last >>= plan.last_shift[:, None]
+    last &= np.uint64(0xFF)
     # "1.e5" and "1.E5": Arrow takes them, JSON does not (a frame id with one of them
     # is left to the caller too).
-    dot_e = (buf[:-1] == 46) & ((buf[1:] | 32) == 101)
-    if dot_e.any():
-        hits = np.flatnonzero(dot_e)
-        at = np.searchsorted(s0, hits, side="right") - 1
-        inside = (at >= 0) & (hits < e0[np.maximum(at, 0)])
-        good[at[inside]] = False
-    slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
-    ij = [slot[i] for i in _INTS]
-    fj = [slot[i] for i in _FLOATS]
-    keep = np.flatnonzero(good)
-    for cols, integer in ((ij, True), (fj, False)):
-        vs, w = vstart[keep][:, cols], width[keep][:, cols]
-        fine = _number_ok(buf, w32, vs.ravel(), w.ravel(), integer)
-        good[keep] &= fine.reshape(-1, len(cols)).all(axis=1)
-    jf = slot[_FRAME]
-    keep = np.flatnonzero(good)
-    fs, fw = vstart[keep, jf], width[keep, jf]
-    off = np.zeros(keep.size + 1, dtype=np.int64)
+    hits = _dot_e(buf)
+    if hits.size:
+        at1 = np.searchsorted(s0, hits, side="right") - 1
+        inside = (at1 >= 0) & (hits < e0[np.maximum(at1, 0)])
+        good[at1[inside]] = False
+    if not good.all():
+        keep = np.flatnonzero(good)
+        idx, vstart, width, head, last = (
+            idx[keep],
+            vstart[:, keep],
+            width[:, keep],
+            head[:, keep],
+            last[:, keep],
+        )
+    vs, w = vstart[plan.nums], width[plan.nums]
+    head, last = head[plan.nums], last[plan.nums]
+    fine = _numbers_ok(buf, vs, w, head, last)
+    fs, fw = vstart[plan.frame], width[plan.frame]
+    if not fine.all():
+        keep = np.flatnonzero(fine)
+        idx, fs, fw, vs, w, head = (
+            idx[keep],
+            fs[keep],
+            fw[keep],
+            vs[:, keep],
+            w[:, keep],
+            head[:, keep],
+        )
+    tail = w64[vs + w - 8]  # the word ending at each number's end (bytes 4.. inline)
+    m = idx.size
+    off = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(fw, out=off[1:])
     total = int(off[-1])
-    raw = buf[np.arange(total, dtype=np.int64) + np.repeat(fs - off[:-1], fw)]
-    fine = np.ones(keep.size, dtype=bool)
+    if m and fw.min() == fw.max():  # one width (the usual: one frame id)
+        raw = buf[(fs[:, None] + np.arange(fw[0])).ravel()]
+    else:
+        raw = buf[np.arange(total, dtype=np.int64) + np.repeat(fs - off[:-1], fw)]
+    fine = np.ones(m, dtype=bool)
     bad_byte = (raw < 32) | (raw == 34) | (raw == 92)  # a JSON string without escapes
     if bad_byte.any():
         fine[np.searchsorted(off, np.flatnonzero(bad_byte), side="right") - 1] = False
-    frames = pa.StringArray.from_buffers(
-        keep.size, pa.py_buffer(off.astype(np.int32)), pa.py_buffer(raw)
-    )
+    offsets = pa.py_buffer(off.astype(np.int32))
+    frames = pa.StringArray.from_buffers(m, offsets, pa.py_buffer(raw))
     try:
         frames.validate(full=True)
     except pa.ArrowInvalid:  # invalid UTF-8: the frames Python's decoder rejects
-        for r in range(keep.size):
+        for r in range(m):
             try:
                 raw[off[r] : off[r + 1]].tobytes().decode("utf-8")
             except UnicodeDecodeError:
                 fine[r] = False
         frames = pa.StringArray.from_buffers(
-            keep.size,
-            pa.py_buffer(off.astype(np.int32)),
+            m,
+            offsets,
             pa.py_buffer(raw),
             pa.py_buffer(np.packbits(fine, bitorder="little")),
             int((~fine).sum()),
         )
-    vs, w = vstart[keep], width[keep]
-    m = keep.size
-    pbuf = pa.py_buffer(buf)
-    ints_ok = np.ones(2 * m, dtype=bool)
-    ints = _cast(
-        _views(w32, pbuf, vs[:, ij].T.ravel(), w[:, ij].T.ravel()), pa.int64(), ints_ok
-    ).reshape(2, m)
-    fstart, fwid = vs[:, fj].T.ravel(), w[:, fj].T.ravel()
-    fl_ok = np.ones(7 * m, dtype=bool)
-    floats = _cast(_views(w32, pbuf, fstart, fwid), pa.float64(), fl_ok)
+    views = _views(pa.py_buffer(buf), vs.ravel(), w.ravel(), head.ravel(), tail.ravel())
+    ok = np.ones(9 * m, dtype=bool)
+    ints = _cast(views.slice(0, 2 * m), pa.int64(), ok[: 2 * m]).reshape(2, m)
+    floats = _cast(views.slice(2 * m), pa.float64(), ok[2 * m :])
     # An integer -0 is Python's int 0, hence +0.0; Arrow reads the text as -0.0.
-    neg0 = (fwid == 2) & ((w32[fstart] & 0xFFFF) == 0x302D)
+    neg0 = (w[2:] == 2) & ((head[2:] & 0xFFFF) == 0x302D)
     if neg0.any():
-        floats = np.where(neg0, 0.0, floats)
+        floats = np.where(neg0.ravel(), 0.0, floats)
     floats = floats.reshape(7, m)
-    fine &= ints_ok.reshape(2, m).all(axis=0) & fl_ok.reshape(7, m).all(axis=0)
-    regular = np.zeros(n, dtype=bool)
-    regular[idx[keep[fine]]] = True
+    fine &= ok.reshape(9, m).all(axis=0)
+    regular[idx[fine]] = True
     if not fine.all():
         sel = np.flatnonzero(fine)
         ints, floats = ints[:, sel], floats[:, sel]

@@ -332,3 +332,79 @@ def test_json_template_shapes(tmp_path: Path) -> None:
         a = fast.column(name).to_numpy()
         b = ref.column(name).to_numpy()
         assert np.array_equal(a.view(np.uint64), b.view(np.uint64))  # -0.0, NaN bits
+
+
+def test_json_template_scan_edges() -> None:
+    """The template scan at the edges of a chunk buffer (a payload at offset 0, one
+    ending at the buffer's last byte, a last value of width 0 or 1 there) and numbers
+    of every width either side of the 12-byte inline limit of Arrow's string views:
+    regular exactly where Python's ``json`` reads the payload, with its values bit for
+    bit (an integer -0 as +0.0)."""
+    import numpy as np
+
+    from ingest import jsontemplate as jt
+
+    rng = np.random.default_rng(3)
+
+    def text(x: str, w: str = "1.0", sec: str = "1765000000", nsec: str = "5") -> bytes:
+        return (
+            f'{{"timestamp":{{"sec":{sec},"nsec":{nsec}}},"frame_id":"base",'
+            f'"pose":{{"position":{{"x":{x},"y":2.5,"z":-3}},'
+            f'"orientation":{{"x":0,"y":0.0,"z":0.0,"w":{w}}}}}}}'
+        ).encode()
+
+    numbers = ["0", "-0", "7", "-7", "1.5", "-1.5e-7", "1e5", "NaN", "-Infinity", "01", "1."]
+    for digits in range(1, 25):  # every width from 1 to 25 bytes
+        numbers.append(
+            str(int(rng.integers(1, 10))) + "".join(map(str, rng.integers(0, 10, digits - 1)))
+        )
+        numbers.append("-" + numbers[-1])
+        numbers.append(numbers[-1][: digits // 2 + 1] + "." + "9" * max(digits // 2, 1))
+    numbers += [repr(float(v)) for v in rng.normal(size=40) * 10.0 ** rng.integers(-9, 20, 40)]
+    nsecs = ["0", "9", "10", "999999999", "-0", "00", "1e3"]
+    last_w = ["1", "0", "", "-", "1.", "1.0", "0.25"]
+    for payloads in (
+        [text(x, nsec=nsecs[i % len(nsecs)]) for i, x in enumerate(numbers)]
+        + [text("1", w=w) for w in last_w],
+        [text("1", w=w) for w in last_w[::-1]],  # each of them last in the buffer
+    ):
+        for end in range(len(last_w)):
+            chosen = payloads[: len(payloads) - end]
+            gaps = [int(g) for g in rng.integers(0, 9, len(chosen))]
+            gaps[0] = 0  # the first payload at offset 0, the last one ending the buffer
+            starts, blob = [], b""
+            for g, p in zip(gaps, chosen, strict=True):
+                blob += bytes(rng.integers(0, 256, g, dtype=np.uint8)) + p
+                starts.append(len(blob) - len(p))
+            buf = np.frombuffer(blob, dtype=np.uint8)
+            tpl = jt.template(text("1"))
+            assert tpl is not None
+            st = np.asarray(starts, dtype=np.int64)
+            ln = np.asarray([len(p) for p in chosen], dtype=np.int64)
+            regular, sec, nsec, frames, v = jt.scan(buf, st, ln, tpl)
+            want = []
+            for i, p in enumerate(chosen):
+                try:
+                    m = json.loads(p)
+                except ValueError:
+                    assert not regular[i], p
+                    continue
+                ok = (
+                    all(type(m["timestamp"][k]) is int for k in ("sec", "nsec"))
+                    and b".e" not in p.lower()
+                )
+                assert bool(regular[i]) == ok, p
+                if ok:
+                    pos, q = m["pose"]["position"], m["pose"]["orientation"]
+                    want.append(
+                        (
+                            m["timestamp"]["sec"],
+                            m["timestamp"]["nsec"],
+                            [float(pos[k]) for k in "xyz"] + [float(q[k]) for k in "xyzw"],
+                        )
+                    )
+            assert sec.tolist() == [s for s, _, _ in want]
+            assert nsec.tolist() == [n for _, n, _ in want]
+            assert frames.to_pylist() == ["base"] * len(want)
+            got = np.asarray([x for _, _, x in want], dtype=np.float64).reshape(-1, 7)
+            assert np.array_equal(v.view(np.uint64), got.view(np.uint64))
