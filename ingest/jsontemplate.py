@@ -47,7 +47,9 @@ _FLOATS = (3, 4, 5, 6, 7, 8, 9)
 _CONTAINERS = {(), ("timestamp",), ("pose",), ("pose", "position"), ("pose", "orientation")}
 
 _TOKEN = re.compile(
-    rb'\s*(?:(?P<open>\{)|(?P<close>\})|(?P<comma>,)|(?P<colon>:)|"(?P<str>[^"\\\x00-\x1f]*)"'
+    # JSON's white space is exactly these four: \s would also take \x0b and \x0c
+    rb"[ \t\n\r]*(?:(?P<open>\{)|(?P<close>\})|(?P<comma>,)|(?P<colon>:)"
+    rb'|"(?P<str>[^"\\\x00-\x1f]*)"'
     rb"|(?P<num>-?(?:0|[1-9][0-9]*)(?:\.[0-9]+)?(?:[eE][-+]?[0-9]+)?))"
 )
 _COLON = 58
@@ -80,7 +82,7 @@ def template(payload: bytes) -> Template | None:
     while pos < len(payload):
         m = _TOKEN.match(payload, pos)
         if m is None:
-            if payload[pos:].strip():
+            if payload[pos:].strip(b" \t\n\r"):
                 return None
             break
         kind = m.lastgroup
@@ -105,7 +107,10 @@ def template(payload: bytes) -> Template | None:
             colons += 1
             last_colon = start
         elif kind == "str" and expect_key:
-            key, expect_key = m.group("str").decode(), False
+            try:
+                key, expect_key = m.group("str").decode(), False
+            except UnicodeDecodeError:  # not JSON text: the other paths say why
+                return None
         elif kind in ("str", "num") and key is not None:
             leaf = (*path, key)
             if leaf not in LEAVES:

@@ -408,3 +408,29 @@ def test_json_template_scan_edges() -> None:
             assert frames.to_pylist() == ["base"] * len(want)
             got = np.asarray([x for _, _, x in want], dtype=np.float64).reshape(-1, 7)
             assert np.array_equal(v.view(np.uint64), got.view(np.uint64))
+
+
+def test_json_template_refuses_what_json_refuses() -> None:
+    """Form feed and vertical tab are not JSON white space; a key that is not UTF-8 is
+    not JSON text: no template, so the other paths decide (and lose them as json does)."""
+    import json
+
+    from ingest.jsontemplate import template
+
+    good = json.dumps(
+        {
+            "timestamp": {"sec": 1, "nsec": 2},
+            "frame_id": "base",
+            "pose": {
+                "position": {"x": 1.0, "y": 2.0, "z": 3.0},
+                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+            },
+        }
+    ).encode()
+    assert template(good) is not None
+    for bad in (
+        good.replace(b" ", b"\x0c", 1),
+        good.replace(b" ", b"\x0b", 1),
+        good.replace(b'"frame_id"', b'"fr\xffame_id"'),
+    ):
+        assert template(bad) is None
