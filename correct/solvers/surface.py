@@ -630,6 +630,16 @@ def _lsq_surface(
         singular,
         "pose not determined by the features: the normal matrix is singular",
     )
+    # A part still moving after the last iteration has no solution to report: its last
+    # iterate can be anywhere (an exactly determined, ill-conditioned fit can wander).
+    if iterations > 0:
+        moving = ~np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x)), axis=0)
+        _flag(
+            degenerate,
+            reasons,
+            moving & ~singular,
+            f"no convergence: Gauss-Newton still moving after {iterations} iterations",
+        )
 
     # ---- uncertainty and conditioning of the solved block
     sing_final = singular

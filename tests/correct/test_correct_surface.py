@@ -338,3 +338,14 @@ def test_a_surface_part_that_determines_nothing_is_degenerate() -> None:
     assert row["status"] == "degenerate"
     assert "determine none of the free parameters" in row["status_reason"]
     assert row["dofs"] is None and row["px_mm"] is None and row["qw"] is None
+
+
+def test_a_fit_still_moving_after_the_last_iteration_is_not_reported() -> None:
+    """Gauss-Newton cut short (here: one iteration from a rotated 3-2-1 part) has no
+    solution to give: degenerate with the reason, never its last iterate as a result."""
+    nom, meas, sig, nrm, _truth = _pattern_batch("3-2-1", 20, seed=9)
+    short = lsq_surface(nom, meas, sig, nrm, iterations=1)
+    assert short.degenerate.all()
+    assert all("no convergence" in r for r in short.reason)
+    full = lsq_surface(nom, meas, sig, nrm)
+    assert not full.degenerate.any()
