@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import platform
 import re
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -39,3 +41,13 @@ def record(section: str, body: str) -> None:
         else (text.rstrip("\n") + "\n\n" + block)
     )
     RESULTS.write_text(text)
+
+
+def best_of(fn: Callable[[], object], repeat: int) -> float:
+    """The shortest of ``repeat`` wall-clock runs of ``fn``, in seconds."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best

@@ -21,7 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._machine import machine, record
+from bench._machine import best_of, machine, record
 from ingest.reader import read_log
 from ingest.schema import Role
 from ingest.writer import write_log
@@ -30,15 +30,6 @@ from posetrail.sim import SimConfig, simulate_shift
 from posetrail.sim.cell import write_cell_log
 
 PARTS_PER_HOUR = 190  # ~6 s of motion per part plus 8–15 s gaps (bench/ingest.py)
-
-
-def _best(fn, repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main() -> int:
@@ -67,8 +58,8 @@ def main() -> int:
     res_c = read_log(cell, mapping)
     tcp_n, tcp_c = res_n.tables[Role.TCP_POSE].num_rows, res_c.tables[Role.TCP_POSE].num_rows
     tf_rows = sum(t.messages_decoded for t in res_c.report.topics if t.role == "transform")
-    t_native = _best(lambda: read_log(native), args.repeat)
-    t_cell = _best(lambda: read_log(cell, mapping), args.repeat)
+    t_native = best_of(lambda: read_log(native), args.repeat)
+    t_cell = best_of(lambda: read_log(cell, mapping), args.repeat)
     ratio = t_cell / t_native
     mib = [p.stat().st_size / 2**20 for p in (native, cell)]
     verdict = "met" if ratio <= 1.5 else "MISSED"

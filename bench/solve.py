@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import platform
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench._machine import machine
+from bench._machine import best_of, machine
 from bench.accuracy import record_part
 from correct import path_deviation
 from correct.geometry import matrix_from_angles
@@ -79,15 +78,6 @@ def _shift(rng: np.random.Generator, n: int, k: int) -> tuple[np.ndarray, ...]:
     measured = np.einsum("nij,nkj->nki", r, nominal) + t[:, None, :]
     measured += rng.normal(size=measured.shape) * 0.005
     return nominal, measured, sigma
-
-
-def _best(fn: Callable[[], object], repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def _scipy_loop(nominal: np.ndarray, measured: np.ndarray, sigma: np.ndarray) -> None:
@@ -161,14 +151,14 @@ def main() -> int:
     rates: dict[str, float] = {}
     rows = []
     for name, k, count, fn in cases:
-        rate = count / _best(fn, args.repeat)
+        rate = count / best_of(fn, args.repeat)
         rates.setdefault(name, rate)
         rows.append(f"| {name} | {k} | {count:,} | {rate:,.0f} |")
         print(rows[-1], flush=True)
 
     m = args.scipy_parts
     sub = tuple(x[:m] for x in five)
-    scipy_rate = m / _best(lambda: _scipy_loop(*sub), max(1, args.repeat // 2))
+    scipy_rate = m / best_of(lambda: _scipy_loop(*sub), max(1, args.repeat // 2))
     rows.append(
         f"| scipy `Rotation.align_vectors`, per-part loop | 5 | {m:,} | {scipy_rate:,.0f} |"
     )
@@ -176,7 +166,7 @@ def main() -> int:
 
     samples, part, vertices, wp_count = _path_case(rng, args.path_parts)
     n_samples = samples.shape[0]
-    path_rate = n_samples / _best(
+    path_rate = n_samples / best_of(
         lambda: path_deviation(samples, part, vertices, wp_count), max(1, args.repeat // 2)
     )
     ratio = rates["lsq6"] / scipy_rate

@@ -15,7 +15,6 @@ import argparse
 import shutil
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -23,18 +22,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pyarrow.compute as pc
 import pyarrow.dataset as ds
 
-from bench._machine import machine, record
+from bench._machine import best_of, machine, record
 from posetrail.audit.trace import trace_part
 from tests.replay.builders import sha_of, synthetic_log, write_store
-
-
-def _best(fn, repeat: int) -> float:
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def main() -> int:
@@ -64,8 +54,8 @@ def main() -> int:
                 d = ds.dataset(root / name, format="parquet", partitioning="hive")
                 d.to_table(filter=pc.field("part_id") == target)
 
-        t_trace = _best(lambda: trace_part(root, target, root / "t.rrd"), args.repeat)
-        t_scan = _best(scan, args.repeat)
+        t_trace = best_of(lambda: trace_part(root, target, root / "t.rrd"), args.repeat)
+        t_scan = best_of(scan, args.repeat)
     finally:
         shutil.rmtree(root, ignore_errors=True)
     n = args.parts_per_log * args.logs

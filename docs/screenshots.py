@@ -38,7 +38,7 @@ if str(REPO) not in sys.path:  # the harness lives with the tests
     sys.path.insert(0, str(REPO))
 
 from tests.replay.viewer import Viewer, measure, shows_a_part, spawn_viewer  # noqa: E402
-from tests.system import APT_CHROMIUM, APT_VULKAN, vulkan_drivers  # noqa: E402
+from tests.system import APT_CHROMIUM, APT_VULKAN, CHROMIUM_FLAGS, vulkan_drivers  # noqa: E402
 
 POSETRAIL = Path(sys.executable).parent / "posetrail"
 DOCS = Path(__file__).resolve().parent
@@ -137,13 +137,7 @@ def shoot_audit(html: Path, png: Path, work: Path) -> None:
     done = subprocess.run(
         [
             chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
+            *CHROMIUM_FLAGS,
             "--hide-scrollbars",
             f"--user-data-dir={work / 'chromium-profile'}",
             f"--screenshot={raw}",

@@ -41,6 +41,19 @@ _VULKAN_ICD_DIRS = (
 )
 
 
+# Headless Chromium as root on a closed network: no sandbox, no GPU, none of the
+# background connections that this machine refuses (env skill, "How to explore").
+CHROMIUM_FLAGS = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+)
+
+
 def in_ci() -> bool:
     """True under ``CI=true`` (also ``1`` / ``yes``, any case)."""
     return os.environ.get("CI", "").strip().lower() in {"true", "1", "yes"}

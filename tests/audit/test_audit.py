@@ -16,7 +16,7 @@ from posetrail.audit.spc import imr_limits
 from posetrail.cli import main
 from posetrail.config import load_config
 from tests.replay.builders import Tables, build_tables, part_row, sha_of, synthetic_log, write_store
-from tests.system import require_chromium
+from tests.system import CHROMIUM_FLAGS, require_chromium
 
 EVIL = "<script>alert(1)</script>"
 
@@ -144,13 +144,7 @@ def test_html_renders_in_headless_chromium(report: AuditReport, tmp_path: Path) 
     done = subprocess.run(
         [
             chromium,
-            "--headless",
-            "--no-sandbox",
-            "--disable-gpu",
-            "--disable-background-networking",
-            "--disable-component-update",
-            "--disable-sync",
-            "--no-first-run",
+            *CHROMIUM_FLAGS,
             f"--user-data-dir={tmp_path / 'profile'}",
             f"--screenshot={png}",
             "--window-size=1280,2000",
