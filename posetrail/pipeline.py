@@ -19,6 +19,7 @@ import pyarrow.compute as pc
 
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
+from replay.worker import RecordingWorker
 
 from . import __version__
 from .store import KIND_RUN, open_store, safe_name
@@ -250,60 +251,75 @@ def process_log(
 
         written: Future[None] | None = None
         lane = _Lane(background=workers > 1)
+        # With a spare core the recording is written by a child process that imports
+        # rerun now, while this one reads, and encodes the recording while this one
+        # writes the last Parquet files.
+        recorder = RecordingWorker.start() if recording and workers > 1 else None
         try:
-            for k, segment in enumerate(reader.segments()):
-                tables = dict(segment)
-                for role, seen in state.items():  # programs and calibrations stay in force
-                    seen.append(segment[role])
-                    tables[role] = pa.concat_tables(seen)
-                del segment
-                if written is not None:  # one segment in flight: memory stays bounded
+            try:
+                for k, segment in enumerate(reader.segments()):
+                    tables = dict(segment)
+                    for role, seen in state.items():  # programs and calibrations stay
+                        seen.append(segment[role])
+                        tables[role] = pa.concat_tables(seen)
+                    del segment
+                    if written is not None:  # one segment in flight: memory stays bounded
+                        written.result()
+                    corrected: Future[pa.Table] = lane.submit(correct_segment, tables)
+                    written = lane.submit(write_segment, k, corrected)
+                    del tables
+                if written is not None:
                     written.result()
-                corrected: Future[pa.Table] = lane.submit(correct_segment, tables)
-                written = lane.submit(write_segment, k, corrected)
-                del tables
-            if written is not None:
-                written.result()
-        finally:
-            lane.close(cancel=True)
-        # The rest as with one core: the recording running beside the last Parquet
-        # writes was measured slower (rerun's own threads), not faster.
-        report = reader.report
-        assert report is not None
-        combined = CorrectResult(
-            parts=_concat(kept["parts"], out.PARTS),
-            features=_concat(kept["features"], out.FEATURES),
-            programs=_concat(kept["programs"], out.PROGRAMS),
-            path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
-            warnings=tuple(warnings),
-        )
-        for dataset in ("parts", "features", "programs"):
-            tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
-        files, topics = report_tables([report], __version__)
-        tx.add_table("ingest", files)
-        tx.add_table("ingest_topics", topics)
-        if resolved:
-            tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
-        if recording:
-            stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
-            rel = f"recordings/{stem}-{sha[:12]}.rrd"
-            scratch = tx.scratch_path(rel)
-            # Here, not at the top: rerun takes ~0.5 s to import, a run without a
-            # recording need not pay it.
-            from replay import write_recording
-
-            write_recording(
-                scratch,
-                parts=combined.parts,
-                features=combined.features,
-                programs=combined.programs,
-                path_samples=combined.path,
-                lineage={**meta, "configuration": json.dumps(_config_dict(config), sort_keys=True)},
-                recording_id=f"{sha[:16]}-{chash}",
-                max_path_points_per_part=DISPLAY_POINTS_PER_PART,
+            finally:
+                lane.close(cancel=True)
+            report = reader.report
+            assert report is not None
+            combined = CorrectResult(
+                parts=_concat(kept["parts"], out.PARTS),
+                features=_concat(kept["features"], out.FEATURES),
+                programs=_concat(kept["programs"], out.PROGRAMS),
+                path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
+                warnings=tuple(warnings),
             )
-            tx.add_file(rel, scratch)
-            rrd = store.local_path(rel) if store.local else None
+            if recording:
+                stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
+                rel = f"recordings/{stem}-{sha[:12]}.rrd"
+                scratch = tx.scratch_path(rel)
+                job = dict(
+                    parts=combined.parts,
+                    features=combined.features,
+                    programs=combined.programs,
+                    path_samples=combined.path,
+                    lineage={
+                        **meta,
+                        "configuration": json.dumps(_config_dict(config), sort_keys=True),
+                    },
+                    recording_id=f"{sha[:16]}-{chash}",
+                    max_path_points_per_part=DISPLAY_POINTS_PER_PART,
+                )
+                if recorder is not None:
+                    recorder.send(scratch, **job)
+            for dataset in ("parts", "features", "programs"):
+                tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
+            files, topics = report_tables([report], __version__)
+            tx.add_table("ingest", files)
+            tx.add_table("ingest_topics", topics)
+            if resolved:
+                tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
+            if recording:
+                if recorder is not None:
+                    recorder.wait()
+                else:
+                    # Here, not at the top: rerun takes ~0.5 s to import, a run without
+                    # a recording need not pay it.
+                    from replay import write_recording
+
+                    write_recording(scratch, **job)  # type: ignore[arg-type]
+                tx.add_file(rel, scratch)
+                rrd = store.local_path(rel) if store.local else None
+        finally:
+            if recorder is not None:
+                recorder.close()
     return LogOutcome(source, report, combined, rrd, _status_counts(combined.parts))
 
 

@@ -1,0 +1,195 @@
+"""A recording written by a child process, on a core of its own.
+
+``rerun`` takes about half a second to import and a recording a few tenths more to
+encode; a run with a spare core need not wait for either. :meth:`RecordingWorker.start`
+spawns ``python -m replay.worker`` at the start of a run: the child imports
+``replay.recording`` (and with it rerun) while the parent reads and corrects the log,
+then waits for one job on its stdin. :meth:`RecordingWorker.send` hands it the tables;
+the parent writes its Parquet meanwhile, and :meth:`RecordingWorker.wait` collects the
+answer. The child calls :func:`replay.recording.write_recording` exactly as the parent
+would, so the file is the same.
+
+The job on the pipe: a frame (8-byte little-endian length, then that many bytes) of
+JSON (the output path and the keyword arguments), then one frame per table, each an
+Arrow IPC stream. The answer: one JSON line on stdout (``{"ok": true, ...}`` or
+``{"ok": false, "error": ...}``). A child whose stdin closes before a whole job
+arrives (the parent failed, or was killed) exits having written nothing.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import struct
+import subprocess
+import sys
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import pyarrow as pa
+
+from replay.errors import ReplayError
+
+TABLES = ("parts", "features", "programs", "path_samples")
+_LEN = struct.Struct("<Q")
+
+
+def _frame(stream: IO[bytes], payload: bytes | memoryview) -> None:
+    stream.write(_LEN.pack(len(payload)))
+    stream.write(payload)
+
+
+def _read_exact(stream: IO[bytes], n: int) -> bytes | None:
+    chunks = [b""]
+    while n:
+        got = stream.read(n)
+        if not got:
+            return None
+        chunks.append(got)
+        n -= len(got)
+    return b"".join(chunks)
+
+
+def _read_frame(stream: IO[bytes]) -> bytes | None:
+    head = _read_exact(stream, _LEN.size)
+    if head is None:
+        return None
+    (n,) = _LEN.unpack(head)
+    return _read_exact(stream, n)
+
+
+def _ipc(table: pa.Table) -> pa.Buffer:
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_stream(sink, table.schema) as writer:
+        writer.write_table(table)
+    return sink.getvalue()
+
+
+class RecordingWorker:
+    """One child process that writes one recording (see the module docstring)."""
+
+    def __init__(self, proc: subprocess.Popen[bytes], errors: IO[bytes]) -> None:
+        self._proc = proc
+        self._errors = errors  # the child's stderr: a file, so that it never blocks
+        self._sent = False
+
+    @classmethod
+    def start(cls) -> RecordingWorker:
+        """Spawn the child; it starts importing rerun at once."""
+        errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed by close())
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "replay.worker"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=errors,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        return cls(proc, errors)
+
+    def send(
+        self,
+        path: Path,
+        *,
+        parts: pa.Table,
+        features: pa.Table,
+        programs: pa.Table,
+        path_samples: pa.Table,
+        lineage: Mapping[str, str],
+        recording_id: str | None = None,
+        max_path_points_per_part: int | None = None,
+    ) -> None:
+        """Hand over the job; returns once the child has the tables (not the file)."""
+        if self._sent:
+            raise ReplayError("a recording worker takes one job")
+        self._sent = True
+        header = {
+            "path": str(path),
+            "lineage": dict(lineage),
+            "recording_id": recording_id,
+            "max_path_points_per_part": max_path_points_per_part,
+        }
+        tables = dict(parts=parts, features=features, programs=programs, path_samples=path_samples)
+        stdin = self._proc.stdin
+        assert stdin is not None
+        try:
+            _frame(stdin, json.dumps(header).encode())
+            for name in TABLES:
+                _frame(stdin, memoryview(_ipc(tables[name])))
+            stdin.close()
+        except (BrokenPipeError, OSError):
+            self.wait()  # raises with what the child said
+            raise ReplayError("the recording worker stopped before it took the job") from None
+
+    def wait(self) -> dict[str, Any]:
+        """The child's answer once the recording is written; a ReplayError if it failed."""
+        self._close_stdin()
+        assert self._proc.stdout is not None
+        out = self._proc.stdout.read()
+        self._proc.wait()
+        lines = out.decode(errors="replace").strip().splitlines()
+        answer: dict[str, Any] = {}
+        if lines:
+            try:
+                answer = json.loads(lines[-1])
+            except ValueError:
+                answer = {}
+        if self._proc.returncode == 0 and answer.get("ok"):
+            return answer
+        self._errors.seek(0)
+        err = self._errors.read().decode(errors="replace").strip()
+        why = answer.get("error") or err[-2000:]
+        raise ReplayError(
+            f"the recording worker failed (exit {self._proc.returncode}): {why or 'no output'}"
+        )
+
+    def _close_stdin(self) -> None:
+        stdin = self._proc.stdin
+        if stdin is not None and not stdin.closed:
+            with contextlib.suppress(BrokenPipeError):
+                stdin.close()
+
+    def close(self) -> None:
+        """Stop the child if it is still running (a run that failed before its end)."""
+        if self._proc.poll() is None:
+            self._proc.kill()
+        self._close_stdin()
+        self._proc.wait()
+        if self._proc.stdout is not None:
+            self._proc.stdout.close()
+        self._errors.close()
+
+
+def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
+    from replay.recording import write_recording  # rerun: while the parent works
+
+    head = _read_frame(stdin)
+    if head is None:
+        return 0  # no job: the parent went away or had nothing to record
+    header = json.loads(head)
+    tables: dict[str, pa.Table] = {}
+    for name in TABLES:
+        body = _read_frame(stdin)
+        if body is None:
+            return 0  # a job cut short: write nothing
+        tables[name] = pa.ipc.open_stream(pa.py_buffer(body)).read_all()
+    try:
+        summary = write_recording(
+            Path(header["path"]),
+            lineage=header["lineage"],
+            recording_id=header["recording_id"],
+            max_path_points_per_part=header["max_path_points_per_part"],
+            **tables,
+        )
+    except ReplayError as exc:
+        stdout.write(json.dumps({"ok": False, "error": str(exc)}).encode() + b"\n")
+        return 1
+    answer = {"ok": True, "size_bytes": summary.size_bytes, "parts": summary.parts}
+    stdout.write(json.dumps(answer).encode() + b"\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_serve(sys.stdin.buffer, sys.stdout.buffer))
