@@ -124,6 +124,14 @@ def _parser() -> argparse.ArgumentParser:
     ing.add_argument(
         "--config", type=Path, metavar="FILE.toml", help="the mapping of a cell's own log"
     )
+    ing.add_argument(
+        "--jobs",
+        "-j",
+        type=int,
+        metavar="N",
+        help="cores to use (default: all): with two or more, a segment is written while"
+        " the next one is read",
+    )
 
     sim = add("simulate", help="write a simulated shift as MCAP plus its truth")
     sim.add_argument("--out", required=True, type=Path, metavar="FILE.mcap")
@@ -248,8 +256,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_ingest(args: argparse.Namespace) -> int:
+    from .config import default_jobs
     from .pipeline import ingest_only
 
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     _check_inputs(args.logs)
     settings = _load_settings(args.config)
     _check_mapping(settings, args.logs, args.config)
@@ -257,7 +268,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     failures = 0
     for path in args.logs:
         try:
-            r = ingest_only(path, args.out, mapping=mapping)
+            r = ingest_only(path, args.out, mapping=mapping, workers=args.jobs or default_jobs())
         except UnreadableLogError as exc:
             failures += 1
             print(f"posetrail: error: {exc}", file=sys.stderr)

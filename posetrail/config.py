@@ -30,6 +30,7 @@ geometry ``features`` / ``features_file`` of ``[programs.*]``): those keys are r
 from __future__ import annotations
 
 import dataclasses
+import os
 import tomllib
 import types
 import typing
@@ -156,3 +157,11 @@ def load_settings(path: Path) -> Settings:
 def load_config(path: Path) -> CorrectConfig:
     """``correct``'s settings of a configuration file (the mapping is checked too)."""
     return load_settings(path).correct
+
+
+def default_jobs() -> int:
+    """The cores this process may use (``--jobs`` unset)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)

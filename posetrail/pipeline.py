@@ -346,9 +346,12 @@ def ingest_only(
     *,
     segment_rows: int | None = SEGMENT_ROWS,
     mapping: LogMapping | None = None,
+    workers: int = 1,
 ) -> FileReport:
     """Write the canonical tables and the ingest account alone (``posetrail ingest``),
-    as one commit of kind ``ingest``, segment by segment."""
+    as one commit of kind ``ingest``, segment by segment. With ``workers`` of two or
+    more, segment k is written (Parquet encoding and fsync, which release the GIL) on a
+    second thread while segment k + 1 is read; the store gets the same bytes."""
     reader = LogReader(source, segment_rows=segment_rows, mapping=mapping)
     meta = {
         "posetrail_version": __version__,
@@ -356,9 +359,23 @@ def ingest_only(
         "source_sha256": reader.sha256,
     }
     with open_store(out_dir).transaction(reader.sha256, metadata=meta, kind="ingest") as tx:
-        for k, segment in enumerate(reader.segments()):
+
+        def write_segment(k: int, segment: dict[Role, pa.Table]) -> None:
             for role in Role:
                 tx.add_table(f"canonical_{role.value}", segment[role], piece=k)
+
+        written: Future[None] | None = None
+        lane = _Lane(background=workers > 1)
+        try:
+            for k, segment in enumerate(reader.segments()):
+                if written is not None:  # one segment in flight: memory stays bounded
+                    written.result()
+                written = lane.submit(write_segment, k, segment)
+                del segment
+            if written is not None:
+                written.result()
+        finally:
+            lane.close(cancel=True)
         report = reader.report
         assert report is not None
         files, topics = report_tables([report], __version__)

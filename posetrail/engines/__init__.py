@@ -9,9 +9,10 @@
 
 from __future__ import annotations
 
+from ..config import default_jobs
 from .batch import BatchOptions, BatchResult, run_batch
 from .inputs import expand_inputs
-from .tasks import ENGINES, LogSummary, Task, default_jobs, process_one, run_key
+from .tasks import ENGINES, LogSummary, Task, process_one, run_key
 
 __all__ = [
     "ENGINES",

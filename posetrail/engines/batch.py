@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from correct import CorrectConfig
+from posetrail.config import default_jobs
 from posetrail.errors import UsageError
 from posetrail.progress import Progress
 from posetrail.store import Recovery, open_store
@@ -32,7 +33,6 @@ from .tasks import (
     SKIPPED,
     LogSummary,
     Task,
-    default_jobs,
     run_key,
 )
 

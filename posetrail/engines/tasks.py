@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -33,13 +32,6 @@ SKIPPED: Final = "skipped"
 FAILED: Final = "failed"
 ENGINES: Final = ("local", "dask")
 _WORST = 8  # parts not ok kept per log summary
-
-
-def default_jobs() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def run_key(config: CorrectConfig, options: Mapping[str, Any] | None = None) -> str:

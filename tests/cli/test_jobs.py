@@ -124,3 +124,36 @@ def test_run_with_fewer_logs_than_jobs_shares_the_cores(tmp_path: Path) -> None:
     _run_cli(first, tmp_path / "j1", 1, other)
     _run_cli(first, tmp_path / "j4", 4, other)  # two spawn workers, two cores each
     assert _data(tmp_path / "j4") == _data(tmp_path / "j1")
+
+
+def test_ingest_writes_each_segment_beside_the_next_read(log: Path, tmp_path: Path) -> None:
+    """``posetrail ingest --jobs 2``: segment k written while k + 1 is read, same bytes."""
+    import duckdb
+    import pyarrow.parquet as pq
+
+    from posetrail.pipeline import ingest_only
+
+    for workers in (1, 2):
+        ingest_only(log, tmp_path / f"i{workers}", segment_rows=SEGMENT_ROWS, workers=workers)
+    one, two = _data(tmp_path / "i1"), _data(tmp_path / "i2")
+    assert any("canonical_tcp_pose" in k and "part-3" in k for k in one)  # pieces
+    assert two == one
+    # Times are delta-encoded, and read back exactly by pyarrow and DuckDB alike.
+    tcp = sorted((tmp_path / "i1" / "canonical_tcp_pose").rglob("*.parquet"))
+    meta = pq.ParquetFile(tcp[0]).metadata.row_group(0)
+    names = [meta.column(i).path_in_schema for i in range(meta.num_columns)]
+    stamp = meta.column(names.index("log_time_ns"))
+    assert "DELTA_BINARY_PACKED" in stamp.encodings
+    table = pq.read_table(tcp)
+    ducked = duckdb.sql(
+        f"SELECT log_time_ns FROM read_parquet({[str(p) for p in tcp]}) ORDER BY log_time_ns"
+    ).fetchnumpy()["log_time_ns"]
+    assert (ducked == sorted(table.column("log_time_ns").to_pylist())).all()
+
+
+def test_ingest_refuses_no_cores(
+    log: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["ingest", str(log), "--out", str(tmp_path / "s"), "--jobs", "0"]) == 2
+    assert "--jobs must be at least 1, got 0" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()
