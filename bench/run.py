@@ -13,14 +13,17 @@ Shifts (ROS 2 CDR, written by ``ingest.writer.write_log`` from ``posetrail.sim``
 
 Each command is one child process (the real CLI: ``.venv/bin/posetrail run LOG --out
 STORE --no-progress``), timed as a whole (start-up included, as the converter's is);
-its peak RSS is the larger of its last ``VmHWM`` (``/proc/PID/status``, polled) and its
-``ru_maxrss`` (``wait4``; the shifts are written in a child of their own, so that this
-process stays small and the child's count does not start from ours).
+its peak RSS is the largest of its ``VmHWM`` (``/proc/PID/status``, polled), the sum of
+``VmRSS`` over it and its descendants (polled every 20 ms: a run that writes its recording
+in a child process is counted with that child) and ``ru_maxrss`` (``wait4``; the shifts
+are written in a child of their own, so that this process stays small and the child's
+count does not start from ours).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import shutil
@@ -87,14 +90,32 @@ def write_hours(path: Path, hours: float) -> None:
 # --------------------------------------------------------------------------- timing
 
 
-def _vm_hwm_kib(pid: int) -> int:
+def _status_kib(pid: int, key: str) -> int:
     try:
         for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM"):
+            if line.startswith(key):
                 return int(line.split()[1])
     except (OSError, ValueError):
         pass
     return 0
+
+
+def _descendants(pid: int) -> list[int]:
+    """The process and its children, grandchildren, ... (``/proc/PID/task/*/children``)."""
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        out.append(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            with contextlib.suppress(OSError, ValueError):
+                todo += [int(c) for c in task.read_text().split()]
+    return out
+
+
+def _tree_rss_kib(pid: int) -> int:
+    """Resident memory of the whole process tree now: a run that writes its recording in
+    a child process is counted with that child."""
+    return sum(_status_kib(p, "VmRSS") for p in _descendants(pid))
 
 
 def timed(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, float, str]:
@@ -107,7 +128,7 @@ def timed(cmd: list[str], env: dict[str, str] | None = None) -> tuple[float, flo
     def poll() -> None:
         nonlocal hwm
         while not done.is_set():
-            hwm = max(hwm, _vm_hwm_kib(proc.pid))
+            hwm = max(hwm, _status_kib(proc.pid, "VmHWM"), _tree_rss_kib(proc.pid))
             done.wait(0.02)
 
     poller = threading.Thread(target=poll, daemon=True)
@@ -273,7 +294,9 @@ def main() -> int:
         " --no-progress`,",
         "through the real CLI, start-up included), against `rerun mcap convert LOG -o OUT` of",
         f"the same file in the same run; best of {args.repeat}, interleaved. Peak RSS: the",
-        "child's VmHWM (polled) / ru_maxrss, whichever is larger. `chunks`: the recording's",
+        "largest of the child's VmHWM, the summed VmRSS of its process tree (both polled every",
+        "20 ms; with `--jobs` ≥ 2 the recording is written by a grandchild) and ru_maxrss.",
+        "`chunks`: the recording's",
         "chunk count (`rerun rrd stats`). The 1,200-part shift: the simulator's parts with",
         f"TCP (250 Hz) and joints (50 Hz) cut to {args.motion_s:g} s of motion per part",
         "(see bench/run.py); the long shift: TCP 250 Hz, joints 100 Hz, 190 parts per hour.",
