@@ -243,30 +243,28 @@ class Resolver:
         except TfError as exc:
             self._problem(f"TCP {world} → {tcp}: {exc}")
             return empty
-        keep = np.ones(t.size, bool)
-        if lo is not None:
-            keep &= t >= lo
-        if cut is not None:
-            keep &= t < cut
-        t = t[keep]
-        got = self._lookup(tree, tcp, t) if t.size else None
-        if got is None:
+        # the segment's stretch [lo, cut) of the sorted sample times: a slice, no copy
+        a = 0 if lo is None else int(np.searchsorted(t, lo, side="left"))
+        b = t.size if cut is None else int(np.searchsorted(t, cut, side="left"))
+        t = t[a : max(a, b)]
+        if not t.size:
             return empty
-        valid, xyz, quat = got
-        t, xyz, quat = t[valid], xyz[valid], quat[valid]
+        try:
+            got = tree.lookup_columns(world, tcp, t)
+        except TfError as exc:
+            self._problem(str(exc))
+            return empty
+        valid, v = got
+        if not valid.all():
+            t, v = t[valid], v[:, valid]
         n = t.size
+        cols = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
         return pa.table(
             {
                 "log_time_ns": t,
                 "stamp_ns": t,
                 "frame_id": pa.repeat(world, n) if n else pa.array([], pa.string()),
-                "x_mm": xyz[:, 0],
-                "y_mm": xyz[:, 1],
-                "z_mm": xyz[:, 2],
-                "qw": quat[:, 0],
-                "qx": quat[:, 1],
-                "qy": quat[:, 2],
-                "qz": quat[:, 3],
+                **{c: v[j] for j, c in enumerate(cols)},
                 "topic": pa.repeat(f"tf:{world}->{tcp}", n) if n else pa.array([], pa.string()),
             },
             schema=SCHEMAS[Role.TCP_POSE],

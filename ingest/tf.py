@@ -57,6 +57,7 @@ __all__ = [
     "Link",
     "LinkKind",
     "Pose",
+    "PoseColumns",
     "Poses",
     "Samples",
     "Step",
@@ -168,6 +169,14 @@ class _Data:
 class _Dyn(NamedTuple):
     data: _Data
     inverted: bool
+    at: int | None  # the query times are the link's own samples from this index on
+
+
+class PoseColumns(NamedTuple):
+    """Lookup results as component rows; columns where ``valid`` is False are NaN."""
+
+    valid: Bool  # (n,)
+    v: F64  # (7, n): x, y, z (mm), qw, qx, qy, qz, each row contiguous
 
 
 class TfTree:
@@ -195,7 +204,11 @@ class TfTree:
 
     @classmethod
     def from_table(cls, transforms: pa.Table) -> TfTree:
-        """Group a TRANSFORMS table (ingest.schema) into links, sorted by log_time."""
+        """Group a TRANSFORMS table (ingest.schema) into links, sorted by log_time.
+
+        Batch by batch, without combining chunks: each batch's frame names are coded
+        against the names seen so far, then every link's rows are gathered straight into
+        that link's own arrays (a batch holding one link is a plain slice copy)."""
         missing = [c for c in _COLUMNS if c not in transforms.column_names]
         if missing:
             raise ValueError(
@@ -203,19 +216,18 @@ class TfTree:
             )
         if transforms.num_rows == 0:
             return cls({}, {})
-        pcode, pnames = _codes(transforms.column("parent_frame"))
-        ccode, cnames = _codes(transforms.column("child_frame"))
-        key = pcode * len(cnames) + ccode
-        on_static = _np(pc.ends_with(transforms.column("topic"), STATIC_TOPIC_SUFFIX)).astype(
-            np.bool_, copy=False
-        )
-        log_time = _np(transforms.column("log_time_ns")).astype(np.int64, copy=False)
-        values = [_np(transforms.column(c)).astype(np.float64, copy=False) for c in _VALUES]
+        names: dict[tuple[str, str], int] = {}
+        batches = [_Batch.of(b, names) for b in transforms.select(list(_COLUMNS)).to_batches()]
+        batches = [b for b in batches if b.code.size]
+        counts = np.zeros(len(names), np.int64)
+        for b in batches:
+            counts[b.present] += b.counts
         links: dict[tuple[str, str], Link] = {}
         data: dict[tuple[str, str], _Data] = {}
-        for kv, rows in _group(key, len(pnames) * len(cnames)):
-            name = (pnames[kv // len(cnames)], cnames[kv % len(cnames)])
-            built = _build(name, rows, log_time, on_static, values)
+        filled = _gather(batches, counts)
+        for name, code in names.items():
+            t, static, v = filled[code]
+            built = _build(name, t, static, v)
             if built is not None:
                 links[name], data[name] = built
         return cls(dict(sorted(links.items())), data)
@@ -296,7 +308,15 @@ class TfTree:
         t = np.asarray(t_ns)
         if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
             raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
-        return self._evaluate(self.chain(world, target), t.astype(np.int64, copy=False), None)
+        return self._evaluate(self.chain(world, target), t.astype(np.int64, copy=False))
+
+    def lookup_columns(self, world: str, target: str, t_ns: npt.ArrayLike) -> PoseColumns:
+        """:meth:`lookup` as seven contiguous component rows, without the (n, 3) and
+        (n, 4) copies: what a columnar table is built from."""
+        t = np.asarray(t_ns)
+        if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
+            raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
+        return self._compose(self.chain(world, target), t.astype(np.int64, copy=False))
 
     def sample_times(self, world: str, target: str) -> I64:
         """The log_times of the dynamic link nearest ``target`` (see the module notes)."""
@@ -311,10 +331,8 @@ class TfTree:
     def samples(self, world: str, target: str) -> Samples:
         """``T_world_target`` at :meth:`sample_times`, only where every link has data."""
         chain = self.chain(world, target)
-        near = chain.nearest_dynamic
-        exact = None if near is None else self._data[near.parent, near.child]
         t = self.sample_times(world, target)
-        poses = self._evaluate(chain, t, exact)
+        poses = self._evaluate(chain, t)
         if poses.valid.all():
             return Samples(t, poses.xyz_mm, poses.quat_wxyz)
         ok = poses.valid
@@ -357,7 +375,7 @@ class TfTree:
         near = chain.nearest_dynamic
         if near is not None:
             raise DynamicChainError(world, target, (near.parent, near.child))
-        poses = self._evaluate(chain, np.zeros(1, np.int64), None)
+        poses = self._evaluate(chain, np.zeros(1, np.int64))
         return Pose(poses.xyz_mm[0], poses.quat_wxyz[0])
 
     # --- internals ----------------------------------------------------------------
@@ -381,13 +399,19 @@ class TfTree:
     def _summary(self) -> list[tuple[str, tuple[str, ...]]]:
         return [(t.root, t.frames) for t in self.trees()]
 
-    def _evaluate(self, chain: Chain, t: I64, exact: _Data | None) -> Poses:
-        """Compose the chain at ``t``; ``exact`` is a link whose own times ``t`` are."""
+    def _evaluate(self, chain: Chain, t: I64) -> Poses:
+        valid, out = self._compose(chain, t)
+        return Poses(valid, np.ascontiguousarray(out[:3].T), np.ascontiguousarray(out[3:].T))
+
+    def _compose(self, chain: Chain, t: I64) -> PoseColumns:
+        """Compose the chain at ``t``. A dynamic link whose own samples ``t`` are (the
+        chain's sample times, or a link published in the same messages) is read as is;
+        the others are interpolated."""
         plan: list[_P | _Dyn] = []
         for step in chain.steps:
             d = self._data[step.parent, step.child]
             if step.kind is LinkKind.DYNAMIC:
-                plan.append(_Dyn(d, step.inverted))
+                plan.append(_Dyn(d, step.inverted, _own_samples(d.times, t)))
                 continue
             p = _const(d.v[:, 0])
             p = _inv(p) if step.inverted else p
@@ -400,12 +424,13 @@ class TfTree:
         out = np.empty((7, n))
         valid = np.ones(n, np.bool_)
         for s in range(0, n, _CHUNK):
-            tc, ok = t[s : s + _CHUNK], valid[s : s + _CHUNK]
+            e = min(s + _CHUNK, n)
+            tc, ok = t[s:e], valid[s:e]
             acc: _P | None = None
             for item in plan:
                 if isinstance(item, _Dyn):
-                    if item.data is exact:
-                        p = _rows(item.data.v[:, s : s + _CHUNK])
+                    if item.at is not None:
+                        p = _rows(item.data.v[:, item.at + s : item.at + e])
                     else:
                         p, inside = _interp(item.data, tc)
                         ok &= inside
@@ -415,9 +440,22 @@ class TfTree:
                 acc = p if acc is None else _mul(acc, p)
             acc = _const(np.array([0.0, 0, 0, 1, 0, 0, 0])) if acc is None else acc
             for j in range(7):
-                out[j, s : s + _CHUNK] = acc[j]
-        out[:, ~valid] = np.nan
-        return Poses(valid, np.ascontiguousarray(out[:3].T), np.ascontiguousarray(out[3:].T))
+                out[j, s:e] = acc[j]
+        if not valid.all():
+            out[:, ~valid] = np.nan
+        return PoseColumns(valid, out)
+
+
+def _own_samples(times: I64, t: I64) -> int | None:
+    """``i`` when ``t`` is ``times[i : i + len(t)]``: tf2 gives a link's own sample at
+    its own time, so there is nothing to search or interpolate."""
+    n, m = t.size, times.size
+    if n == 0 or n > m:
+        return None
+    i = int(np.searchsorted(times, t[0], side="left"))
+    if i + n > m or times[i + n - 1] != t[-1] or not np.array_equal(times[i : i + n], t):
+        return None
+    return i
 
 
 # --- building helpers ---------------------------------------------------------------
@@ -430,63 +468,127 @@ def _np(col: pa.ChunkedArray | pa.Array) -> npt.NDArray[np.generic]:
     return out
 
 
-def _codes(col: pa.ChunkedArray) -> tuple[I64, list[str]]:
-    """Integer codes of a string column and the names they index (one dictionary)."""
+def _local_codes(col: pa.Array) -> tuple[I64, list[str]]:
+    """Integer codes of one batch's string column and the names they index."""
     if not pa.types.is_dictionary(col.type):
         col = pc.dictionary_encode(col)
-    col = pa.table({"c": col}).unify_dictionaries().column("c")
-    names: list[str] = col.chunk(0).dictionary.to_pylist()
-    codes = np.concatenate([c.indices.to_numpy(zero_copy_only=False) for c in col.chunks])
+    names: list[str] = col.dictionary.to_pylist()
+    codes = col.indices.to_numpy(zero_copy_only=False)
     return codes.astype(np.int64, copy=False), names
 
 
-def _group(key: I64, span: int) -> list[tuple[int, I64]]:
-    """(key value, row indices in table order) for each distinct key."""
-    if span <= 1 << 24:
-        present = np.flatnonzero(np.bincount(key, minlength=span))
-    else:
-        present = np.unique(key)
-    if len(present) <= _ARGSORT_LINKS:
-        return [(int(k), np.flatnonzero(key == k)) for k in present]
-    order = np.argsort(key, kind="stable")
-    bounds = np.flatnonzero(np.diff(key[order])) + 1
-    return [(int(key[r[0]]), r) for r in np.split(order, bounds)]
+def _on_static(col: pa.Array) -> Bool:
+    """Rows published on a topic ending in ``tf_static``."""
+    if pa.types.is_dictionary(col.type):
+        hit = _np(pc.ends_with(col.dictionary, STATIC_TOPIC_SUFFIX)).astype(np.bool_)
+        out: Bool = hit[col.indices.to_numpy(zero_copy_only=False)]
+        return out
+    return _np(pc.ends_with(col, STATIC_TOPIC_SUFFIX)).astype(np.bool_, copy=False)
 
 
-def _build(
-    name: tuple[str, str],
-    rows: I64,
-    log_time: I64,
-    on_static: Bool,
-    values: list[F64],
-) -> tuple[Link, _Data] | None:
-    published = len(rows)
-    t = log_time[rows]
+class _Batch(NamedTuple):
+    """One record batch of a TRANSFORMS table as numpy views, its rows coded by link."""
+
+    code: npt.NDArray[np.int32]  # (n,) link code of each row
+    present: I64  # the link codes in this batch
+    counts: I64  # rows of each present link
+    log_time: I64
+    on_static: Bool
+    values: list[F64]  # x, y, z, qw, qx, qy, qz
+
+    @classmethod
+    def of(cls, batch: pa.RecordBatch, names: dict[tuple[str, str], int]) -> _Batch:
+        pcode, pnames = _local_codes(batch.column(1))
+        ccode, cnames = _local_codes(batch.column(2))
+        key = pcode * len(cnames) + ccode
+        span = len(pnames) * len(cnames)
+        if span <= 1 << 20:
+            per_key = np.bincount(key, minlength=span)
+            keys = np.flatnonzero(per_key)
+            counts = per_key[keys]
+        else:
+            keys, counts = np.unique(key, return_counts=True)
+        lut = {
+            int(k): names.setdefault(
+                (pnames[k // len(cnames)], cnames[k % len(cnames)]), len(names)
+            )
+            for k in keys.tolist()
+        }
+        present = np.array([lut[int(k)] for k in keys.tolist()], np.int64)
+        if keys.size == 1:
+            code = np.full(key.size, present[0], np.int32)
+        elif span <= 1 << 20:
+            table = np.zeros(span, np.int32)
+            table[keys] = present
+            code = table[key]
+        else:
+            code = present[np.searchsorted(keys, key)].astype(np.int32)
+        log_time = _np(batch.column(0)).astype(np.int64, copy=False)
+        values = [
+            _np(batch.column(3 + j)).astype(np.float64, copy=False) for j in range(len(_VALUES))
+        ]
+        return cls(code, present, counts, log_time, _on_static(batch.column(10)), values)
+
+
+def _gather(batches: list[_Batch], counts: I64) -> list[tuple[I64, Bool, F64]]:
+    """Every link's (log_time, on_static, (7, m) values) in table order, one write each."""
+    out = [
+        (np.empty(int(n), np.int64), np.empty(int(n), np.bool_), np.empty((7, int(n))))
+        for n in counts.tolist()
+    ]
+    at = np.zeros(counts.size, np.int64)
+    for b in batches:
+        if b.present.size == 1:  # one link in the batch: copies of the whole columns
+            code, n = int(b.present[0]), b.code.size
+            t, st, v = out[code]
+            a = int(at[code])
+            t[a : a + n] = b.log_time
+            st[a : a + n] = b.on_static
+            for j, col in enumerate(b.values):
+                v[j, a : a + n] = col
+            at[code] += n
+            continue
+        if b.present.size <= _ARGSORT_LINKS:
+            groups = [(int(c), np.flatnonzero(b.code == c)) for c in b.present.tolist()]
+        else:
+            order = np.argsort(b.code, kind="stable")
+            bounds = np.cumsum(np.bincount(b.code, minlength=counts.size)[np.sort(b.present)])
+            groups = [(int(b.code[r[0]]), r) for r in np.split(order, bounds[:-1]) if r.size]
+        for code, rows in groups:
+            t, st, v = out[code]
+            a, n = int(at[code]), rows.size
+            np.take(b.log_time, rows, out=t[a : a + n])
+            np.take(b.on_static, rows, out=st[a : a + n])
+            for j, col in enumerate(b.values):
+                np.take(col, rows, out=v[j, a : a + n])
+            at[code] += n
+    return out
+
+
+def _build(name: tuple[str, str], t: I64, on_static: Bool, v: F64) -> tuple[Link, _Data] | None:
+    """One link from its rows in table order: sorted, cleaned, static or dynamic."""
+    published = t.size
     if not (t[1:] >= t[:-1]).all():
         order = np.argsort(t, kind="stable")
-        rows, t = rows[order], t[order]
-    v = np.empty((7, len(rows)))
-    for j, col in enumerate(values):
-        np.take(col, rows, out=v[j])
+        t, on_static, v = t[order], on_static[order], v[:, order]
     with np.errstate(invalid="ignore", divide="ignore"):
         v[3:] /= np.sqrt(np.einsum("ij,ij->j", v[3:], v[3:]))
     good = np.isfinite(v).all(axis=0)
-    rejected = published - int(good.sum())
+    rejected = published - int(np.count_nonzero(good))
     if rejected:
-        rows, t, v = rows[good], t[good], v[:, good]
-    if len(rows) == 0:
+        t, on_static, v = t[good], on_static[good], v[:, good]
+    if t.size == 0:
         return None
-    static = on_static[rows]
     repeated = 0
-    if static.any() or published == 1:
+    if on_static.any() or published == 1:
         kind = LinkKind.STATIC
-        keep = np.flatnonzero(static)[-1:] if static.any() else np.array([0])
+        keep = np.flatnonzero(on_static)[-1:] if on_static.any() else np.array([0])
         t, v = t[keep], v[:, keep]
     else:
         kind = LinkKind.DYNAMIC
         first = np.ones(len(t), np.bool_)
         np.not_equal(t[1:], t[:-1], out=first[1:])
-        repeated = len(t) - int(first.sum())
+        repeated = len(t) - int(np.count_nonzero(first))
         if repeated:
             t, v = t[first], v[:, first]
     link = Link(

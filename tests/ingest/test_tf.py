@@ -216,6 +216,40 @@ def test_several_dynamic_links_across_chunks() -> None:
     assert_pose(back.xyz_mm, back.quat_wxyz, invert(ref))
 
 
+def test_links_published_together_are_read_at_their_own_samples() -> None:
+    """Two moving links of the same messages (robot_state_publisher's chain): looked up at
+    a stretch of their own sample times, across chunks, each link is its recorded sample;
+    lookup_columns is the same poses as component rows."""
+    rng = np.random.default_rng(11)
+    n = 3 * tfmod._CHUNK + 50
+    t = T0 + np.arange(n, dtype=np.int64) * 4_000_000 + rng.integers(0, 1_000_000, n)
+    a, b = (
+        (rng.uniform(-500, 500, (n, 3)), quats(rng, n)),
+        (rng.uniform(-50, 50, (n, 3)), quats(rng, n)),
+    )
+    table = pa.concat_tables([rows("base", "a", t, *a), rows("a", "b", t, *b)])
+    tree = TfTree.from_table(table)
+    for sel in (slice(None), slice(7, n - 5), slice(tfmod._CHUNK + 3, 2 * tfmod._CHUNK + 9)):
+        ts = t[sel]
+        got = tree.lookup("base", "b", ts)
+        assert got.valid.all()
+        ref = compose(
+            Ref(t[sel], a[0][sel], a[1][sel]).at(ts), Ref(t[sel], b[0][sel], b[1][sel]).at(ts)
+        )
+        assert_pose(got.xyz_mm, got.quat_wxyz, ref)
+        cols = tree.lookup_columns("base", "b", ts)
+        np.testing.assert_array_equal(cols.v, np.vstack([got.xyz_mm.T, got.quat_wxyz.T]))
+        # the inverse chain walks the same links upwards
+        back = tree.lookup("b", "base", ts)
+        assert_pose(back.xyz_mm, back.quat_wxyz, invert(ref))
+    # a query time between samples still interpolates, and one outside is masked
+    mid = (t[:-1] + t[1:]) // 2
+    got = tree.lookup("base", "b", np.concatenate([mid, [t[-1] + 1]]))
+    assert got.valid[:-1].all() and not got.valid[-1]
+    ref = compose(Ref(t, *a).at(mid), Ref(t, *b).at(mid))
+    assert_pose(got.xyz_mm[:-1], got.quat_wxyz[:-1], ref)
+
+
 def test_midpoints_match_scipy_slerp_and_sign_flips_take_the_short_arc() -> None:
     rng = np.random.default_rng(4)
     t, xyz, q = moving(rng, 500, 0, 4_000_000, jitter=False)
