@@ -7,7 +7,8 @@ tokenizer in Python): the literal text between the ten values, and after which c
 each value starts. For every payload the colons are found once, with numpy over the
 whole chunk buffer; a payload with the template's number of colons has its value spans
 where the template says, and it is *regular* when every literal sits, byte for byte,
-between them. Numbers are then parsed by Arrow (string view over the chunk buffer →
+between them. Numbers are then parsed by Arrow where they lie (a string array over the
+chunk buffer whose elements are the literals and values, all but the numbers null →
 float64 / int64: correctly rounded, as Python's ``float``), after checks that reduce
 what Arrow accepts to JSON's grammar (no ``+1``, ``01``, ``.5``, ``1.``, ``1.e5``,
 ``inf``; ``NaN``, ``Infinity``, ``-Infinity`` as Python's ``json`` reads them; an integer
@@ -147,26 +148,16 @@ def template(payload: bytes) -> Template | None:
     )
 
 
-_PAD = 64  # a buffer shorter than this is padded (the word views need 8 bytes)
-_ALL = (1 << 64) - 1
-# String views of numbers: by width (13 = longer than 12, stored by offset), the mask of
-# the first four bytes, and the shift that takes bytes 4.. of the inline value from the
-# 8-byte word ending at the value's end (64: none; numpy shifts by 64 to 0).
-_FIRST = np.array([(1 << 8 * min(w, 4)) - 1 for w in range(14)], dtype=np.uint64)
-_SHIFT = np.array([8 * (12 - w) if 4 < w <= 12 else 64 for w in range(14)], dtype=np.uint64)
-
-
-def _u64(buf: U8) -> npt.NDArray[np.uint64]:
-    """The 8-byte little-endian word at every byte offset (an unaligned view)."""
-    return np.ndarray(shape=(buf.size - 7,), dtype="<u8", buffer=buf, strides=(1,))
+_PAD = 64  # a buffer shorter than this is padded (the 16-byte windows)
 
 
 class _Plan(NamedTuple):
     """What a template's scan needs as arrays: per value (byte order) its colon and gap,
     the literal lengths, the 16-byte windows that cover the literals (which literal,
     offset from its start, masks and expected words), where in them each value's first
-    four bytes and last byte are, and the rows of the numbers (sec, nsec, x … qw) and
-    of the frame id."""
+    four bytes and last byte are, the rows of the numbers (sec, nsec, x … qw) and of the
+    frame id, and the segments of the numbers in a message's 21 (literal, value, …,
+    literal) segments."""
 
     after: npt.NDArray[np.int64]
     gap1: npt.NDArray[np.int64]
@@ -181,6 +172,10 @@ class _Plan(NamedTuple):
     last_shift: npt.NDArray[np.uint64]
     nums: npt.NDArray[np.int64]
     frame: int
+    int_segs: npt.NDArray[np.int64]  # segment of sec, nsec
+    float_segs: npt.NDArray[np.int64]  # segment of x y z qx qy qz qw
+    int_valid: Mask  # (21,) which segments the int cast reads
+    float_valid: Mask
 
 
 @functools.lru_cache(maxsize=64)
@@ -215,6 +210,12 @@ def _plan(tpl: Template) -> _Plan:
         return np.frombuffer(b"".join(rows), dtype="<u8").reshape(-1, 2).astype(np.uint64)
 
     slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
+    int_segs = np.asarray([2 * slot[i] + 1 for i in _INTS], dtype=np.int64)
+    float_segs = np.asarray([2 * slot[i] + 1 for i in _FLOATS], dtype=np.int64)
+    int_valid = np.zeros(2 * nv + 1, dtype=bool)
+    int_valid[int_segs] = True
+    float_valid = np.zeros(2 * nv + 1, dtype=bool)
+    float_valid[float_segs] = True
     return _Plan(
         np.asarray(tpl.after_colon, dtype=np.int64),
         np.asarray(tpl.gap, dtype=np.int64) + 1,
@@ -229,6 +230,10 @@ def _plan(tpl: Template) -> _Plan:
         np.asarray([8 * (q % 8) for _, q in last], dtype=np.uint64),
         np.asarray([slot[i] for i in (*_INTS, *_FLOATS)], dtype=np.int64),
         slot[_FRAME],
+        int_segs,
+        float_segs,
+        int_valid,
+        float_valid,
     )
 
 
@@ -282,38 +287,45 @@ def _numbers_ok(
     return np.asarray(ok.all(axis=0), dtype=bool)
 
 
-def _views(
+def _offsets(lstart: I64, vstart: I64, end: int) -> tuple[pa.DataType, pa.Buffer]:
+    """The offsets of the candidates' bytes as 21 segments a message (literal 0, value 0,
+    literal 1, …, value 9, literal 10 and the gap to the next message), ending at
+    ``end``: a string array over the chunk buffer with them has each number as an element
+    (no copy of the bytes). Boundaries must not decrease (the caller makes sure)."""
+    k = lstart.shape[1]
+    off = np.empty(21 * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
+    grid = off[:-1].reshape(k, 21)
+    grid[:, 0::2] = lstart.T
+    grid[:, 1::2] = vstart.T
+    off[-1] = end
+    return pa.large_string() if end >= 2**31 else pa.string(), pa.py_buffer(off)
+
+
+def _numbers(
     data: pa.Buffer,
-    starts: I64,
-    widths: I64,
-    head: npt.NDArray[np.uint64],
-    tail: npt.NDArray[np.uint64],
-) -> pa.Array:
-    """``buf[s : s + w]`` as a string view array over ``data`` (the buffer): values of
-    up to 12 bytes inline (from their first four bytes and the word ending at their
-    end), longer ones by offset."""
-    wc = np.minimum(widths, 13)
-    v = np.empty((starts.size, 4), dtype=np.uint32)
-    v[:, 0] = widths
-    v[:, 1] = head & _FIRST[wc]
-    # bytes 4..11 inline, or buffer 0 and the offset
-    v.view(np.uint64)[:, 1] = np.where(
-        widths > 12, starts.view(np.uint64) << np.uint64(32), tail >> _SHIFT[wc]
-    )
-    return pa.Array.from_buffers(pa.string_view(), starts.size, [None, pa.py_buffer(v), data])
+    offsets: tuple[pa.DataType, pa.Buffer],
+    valid: Mask,
+    kind: pa.DataType,
+    ok: Mask,
+) -> np.ndarray:
+    """The ``valid`` (k, 21) segments cast to ``kind`` (the others skipped as nulls);
+    ``ok`` as in :func:`_cast`."""
+    bits = pa.py_buffer(np.packbits(valid.ravel(), bitorder="little"))
+    arr = pa.Array.from_buffers(offsets[0], valid.size, [bits, offsets[1], data])
+    return _cast(arr, kind, ok.ravel()).reshape(valid.shape)
 
 
 def _dot_e(buf: U8) -> I64:
-    """Where ``.e`` or ``.E`` starts in the buffer (Arrow takes ``1.e5``, JSON does not),
-    by 2-byte words at even and at odd offsets."""
-    size = buf.size
-    even = buf[: size & ~1].view("<u2")
-    odd = buf[1 : 1 + ((size - 1) & ~1)].view("<u2")
-    he = (even | 0x2000) == 0x652E
-    ho = (odd | 0x2000) == 0x652E
-    if not (he.any() or ho.any()):
-        return np.empty(0, dtype=np.int64)
-    return np.concatenate([2 * np.flatnonzero(he), 2 * np.flatnonzero(ho) + 1])
+    """Where ``.e`` or ``.E`` starts in the buffer (Arrow takes ``1.e5``, JSON does not):
+    the dots, then the byte after each."""
+    dots = np.flatnonzero(buf[:-1] == 46)
+    hits: I64 = dots[(buf[dots + 1] | 32) == 101]
+    return hits
+
+
+def _none() -> tuple[I64, I64, pa.Array, npt.NDArray[np.float64]]:
+    e = np.empty(0, dtype=np.int64)
+    return e, e, pa.array([], pa.string()), np.empty((0, 7))
 
 
 def scan(
@@ -327,7 +339,6 @@ def scan(
         buf = np.concatenate([buf, np.zeros(_PAD, dtype=np.uint8)])
     plan = _plan(tpl)
     ends = starts + lengths
-    w64 = _u64(buf)
     w128 = np.ndarray(shape=(buf.size - 15,), dtype="V16", buffer=buf, strides=(1,))
     colon = np.flatnonzero(buf == _COLON)
     lo = np.searchsorted(colon, starts)
@@ -341,6 +352,9 @@ def scan(
     lstart[-1] = e0 - plan.litlen[-1]
     width = lstart[1:] - vstart  # value j ends where literal j + 1 begins
     good = (vstart[0] - s0 == plan.litlen[0]) & (width >= 0).all(axis=0)
+    # in buffer order, apart (the segments of the cast must not go back)
+    if idx.size > 1:
+        good[1:] &= s0[1:] >= np.maximum.accumulate(e0[:-1])
     if not good.all():  # the windows of the others now lie inside the buffer
         keep = np.flatnonzero(good)
         idx, s0, e0, vstart, lstart, width = (
@@ -352,6 +366,8 @@ def scan(
             width[:, keep],
         )
     k = idx.size
+    if k == 0:
+        return regular, *_none()
     at = lstart[plan.wlit]
     at += plan.woff[:, None]
     np.minimum(at, w128.size - 1, out=at)  # a last value of width 0 at the buffer's end
@@ -372,29 +388,24 @@ def scan(
         good[at1[inside]] = False
     if not good.all():
         keep = np.flatnonzero(good)
-        idx, vstart, width, head, last = (
+        idx, e0, vstart, lstart, width, head, last = (
             idx[keep],
+            e0[keep],
             vstart[:, keep],
+            lstart[:, keep],
             width[:, keep],
             head[:, keep],
             last[:, keep],
         )
+    k = idx.size
+    if k == 0:
+        return regular, *_none()
     vs, w = vstart[plan.nums], width[plan.nums]
-    head, last = head[plan.nums], last[plan.nums]
-    fine = _numbers_ok(buf, vs, w, head, last)
-    fs, fw = vstart[plan.frame], width[plan.frame]
-    if not fine.all():
-        keep = np.flatnonzero(fine)
-        idx, fs, fw, vs, w, head = (
-            idx[keep],
-            fs[keep],
-            fw[keep],
-            vs[:, keep],
-            w[:, keep],
-            head[:, keep],
-        )
-    tail = w64[vs + w - 8]  # the word ending at each number's end (bytes 4.. inline)
-    m = idx.size
+    good = _numbers_ok(buf, vs, w, head[plan.nums], last[plan.nums])
+    # The frame ids of the good ones, one Arrow string array.
+    named = np.flatnonzero(good)
+    fs, fw = vstart[plan.frame, named], width[plan.frame, named]
+    m = named.size
     off = np.zeros(m + 1, dtype=np.int64)
     np.cumsum(fw, out=off[1:])
     total = int(off[-1])
@@ -423,19 +434,23 @@ def scan(
             pa.py_buffer(np.packbits(fine, bitorder="little")),
             int((~fine).sum()),
         )
-    views = _views(pa.py_buffer(buf), vs.ravel(), w.ravel(), head.ravel(), tail.ravel())
-    ok = np.ones(9 * m, dtype=bool)
-    ints = _cast(views.slice(0, 2 * m), pa.int64(), ok[: 2 * m]).reshape(2, m)
-    floats = _cast(views.slice(2 * m), pa.float64(), ok[2 * m :])
+    good[named[~fine]] = False
+    # The numbers of the good ones, cast where they lie in the chunk buffer.
+    data = pa.py_buffer(buf)
+    offsets = _offsets(lstart, vstart, int(e0[-1]))
+    ok = np.ones((k, 21), dtype=bool)
+    got_i = _numbers(data, offsets, good[:, None] & plan.int_valid, pa.int64(), ok)
+    got_f = _numbers(data, offsets, good[:, None] & plan.float_valid, pa.float64(), ok)
     # An integer -0 is Python's int 0, hence +0.0; Arrow reads the text as -0.0.
-    neg0 = (w[2:] == 2) & ((head[2:] & 0xFFFF) == 0x302D)
+    neg0 = (w[2:] == 2) & ((head[plan.nums[2:]] & 0xFFFF) == 0x302D)
     if neg0.any():
-        floats = np.where(neg0.ravel(), 0.0, floats)
-    floats = floats.reshape(7, m)
-    fine &= ok.reshape(9, m).all(axis=0)
-    regular[idx[fine]] = True
-    if not fine.all():
-        sel = np.flatnonzero(fine)
-        ints, floats = ints[:, sel], floats[:, sel]
-        frames = frames.filter(arrow(fine))
-    return regular, ints[0], ints[1], frames, np.ascontiguousarray(floats.T)
+        got_f[:, plan.float_segs] = np.where(neg0.T, 0.0, got_f[:, plan.float_segs])
+    if not ok.all():
+        good &= ok.all(axis=1)
+    sel = np.flatnonzero(good)
+    ints = got_i[sel[None, :], plan.int_segs[:, None]]
+    floats = got_f[sel[:, None], plan.float_segs[None, :]]
+    if sel.size < m:
+        frames = frames.filter(arrow(good[named]))
+    regular[idx[sel]] = True
+    return regular, ints[0], ints[1], frames, floats
