@@ -2,9 +2,23 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+
+def _rebuild(cls: type[IngestError], args: tuple[Any, ...], state: dict[str, Any]) -> IngestError:
+    exc = cls.__new__(cls)
+    exc.args = args
+    exc.__dict__.update(state)
+    return exc
+
 
 class IngestError(Exception):
-    """Base of every error ingest raises."""
+    """Base of every error ingest raises. Pickled by its message and attributes, not by
+    its constructor's arguments, so that every subclass crosses a process boundary
+    (``ingest.child``) intact."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (_rebuild, (type(self), self.args, dict(self.__dict__)))
 
 
 class UnreadableLogError(IngestError):

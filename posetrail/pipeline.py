@@ -17,6 +17,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from ingest.child import ChildReader
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
 from replay.worker import RecordingWorker
@@ -115,6 +116,27 @@ def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
 
 _T = TypeVar("_T")
 
+# A log at least this big is read by a child process when the run has a spare core
+# (``ingest.child``): from about two segments of a 250 Hz cell on, reading segment k + 1
+# there while this process corrects and writes segment k beats the child's start-up
+# (~0.3 s: a Python with numpy and pyarrow); a smaller log is one segment, nothing to
+# overlap.
+CHILD_READER_BYTES = 64 << 20
+
+
+def _reader(
+    source: Path,
+    segment_rows: int | None,
+    mapping: LogMapping | None,
+    sha256: str | None,
+    workers: int,
+) -> LogReader | ChildReader:
+    """The log's reader: in this process, or with a spare core and a big log, a child."""
+    if workers > 1 and source.is_file() and source.stat().st_size >= CHILD_READER_BYTES:
+        return ChildReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+    return LogReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+
+
 # The GIL switch interval while a log runs on two threads. Both threads run many short
 # numpy / pyarrow calls between stretches of Python; at CPython's default (5 ms) a
 # thread that gave the GIL up for a kernel waits up to that long to get it back, and
@@ -198,7 +220,7 @@ def process_log(
     from .controllers import ROBOT_PROGRAMS_DATASET, merge_programs
 
     display_schema = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
-    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping, sha256=source_sha256)
+    reader = _reader(source, segment_rows, mapping, source_sha256, workers)
     sha = reader.sha256
     chash = config_hash(config)
     name = source_file if source_file is not None else str(source)
@@ -352,7 +374,7 @@ def ingest_only(
     as one commit of kind ``ingest``, segment by segment. With ``workers`` of two or
     more, segment k is written (Parquet encoding and fsync, which release the GIL) on a
     second thread while segment k + 1 is read; the store gets the same bytes."""
-    reader = LogReader(source, segment_rows=segment_rows, mapping=mapping)
+    reader = _reader(source, segment_rows, mapping, None, workers)
     meta = {
         "posetrail_version": __version__,
         "source_file": str(source),

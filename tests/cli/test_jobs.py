@@ -36,8 +36,25 @@ def _data(store: Path) -> dict[str, str]:
     return {k: v for k, v in snapshot(store).items() if not k.endswith(".rrd")}
 
 
-@pytest.mark.parametrize("recording", [False, True])
-def test_workers_write_the_same_store(log: Path, tmp_path: Path, recording: bool) -> None:
+@pytest.mark.parametrize(("recording", "child"), [(False, False), (True, False), (True, True)])
+def test_workers_write_the_same_store(
+    log: Path, tmp_path: Path, recording: bool, child: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``child``: with spare cores the log is read by a child process (``ingest.child``,
+    for logs of at least ``CHILD_READER_BYTES``; here for any) and its recording written
+    by another (``replay.worker``)."""
+    import posetrail.pipeline as pipeline
+
+    children: list[object] = []
+    if child:
+        monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", 0)
+        real = pipeline.ChildReader
+
+        def spy(*args: Any, **kwargs: Any) -> Any:
+            children.append(reader := real(*args, **kwargs))
+            return reader
+
+        monkeypatch.setattr(pipeline, "ChildReader", spy)
     snaps, outcomes = [], []
     switch = sys.getswitchinterval()
     for workers in (1, 2, 3):
@@ -57,6 +74,7 @@ def test_workers_write_the_same_store(log: Path, tmp_path: Path, recording: bool
     assert any(k.endswith(".parquet") and "part-3" in k for k in snaps[0])  # pieces
     assert snaps[1] == snaps[0]
     assert snaps[2] == snaps[0]
+    assert len(children) == (2 if child else 0)  # workers 2 and 3 read in a child
     for outcome in outcomes[1:]:
         assert outcome.result.parts.equals(outcomes[0].result.parts)
         assert outcome.result.path.equals(outcomes[0].result.path)

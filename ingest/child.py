@@ -1,0 +1,189 @@
+"""A log read by a child process, on a core of its own, while this one goes on.
+
+Decoding is mostly short numpy and pyarrow calls between stretches of Python: on a
+second thread of the same process it keeps the GIL from whoever corrects and writes the
+segment before (a run on two threads gained 5-14 %). :class:`ChildReader` runs a
+:class:`~ingest.reader.LogReader` in ``python -m ingest.child`` instead and hands its
+segments over as Arrow IPC files in a spool directory (``/dev/shm`` where there is one),
+which this process maps without copying. It has LogReader's interface (``sha256``,
+``segments()``, then ``report`` and ``n_segments``), and yields the same tables: the
+child is the same reader, and an IPC round trip keeps every buffer, type and schema
+metadata.
+
+The child reads at most ``ahead`` segments past the one this process has taken last, so
+memory stays bounded by a few segments whatever the log's length. Errors in the child
+(an unreadable log, a bad mapping) are raised here as the same exception; a child that
+dies says so with the end of its stderr.
+
+The wire: this process sends the job (a pickle) on the child's stdin, then one byte
+each time it takes a segment; the child answers on stdout with pickles:
+``("segment", k, {role: file})`` per segment, then ``("done", report, n_segments)`` or
+``("error", exception)``. A closed stdin stops the child.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, TYPE_CHECKING, Any
+
+import pyarrow as pa
+
+from ingest.errors import IngestError
+from ingest.reader import FileReport, LogReader
+from ingest.schema import Role
+
+if TYPE_CHECKING:
+    from ingest.mapping import LogMapping
+
+AHEAD = 2  # segments the child may read beyond the last one taken
+
+
+def _spool_root() -> str | None:
+    shm = Path("/dev/shm")
+    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+
+
+def _load(file: str) -> pa.Table:
+    """The table of one IPC file, mapped (no copy); the name is gone at once, the pages
+    stay until the table is freed."""
+    with pa.memory_map(file) as source:
+        table = pa.ipc.open_file(source).read_all()
+    Path(file).unlink()
+    return table
+
+
+class ChildReader:
+    """LogReader's segments, read by a child process (see the module docstring)."""
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        segment_rows: int | None = None,
+        mapping: LogMapping | None = None,
+        sha256: str | None = None,
+        ahead: int = AHEAD,
+    ) -> None:
+        # The same checks and digest as a LogReader here, before any child starts.
+        local = LogReader(path, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+        self.path = local.path
+        self.sha256 = local.sha256
+        self._job = {
+            "path": str(local.path),
+            "segment_rows": segment_rows,
+            "mapping": local.mapping,
+            "sha256": local.sha256,
+            "ahead": ahead,
+        }
+        self.report: FileReport | None = None
+        self.n_segments = 0
+
+    def segments(self) -> Iterator[dict[Role, pa.Table]]:
+        spool = tempfile.mkdtemp(prefix="posetrail-segments-", dir=_spool_root())
+        errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ingest.child"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=errors,
+        )
+        assert proc.stdin is not None and proc.stdout is not None
+        try:
+            pickle.dump({**self._job, "spool": spool}, proc.stdin)
+            proc.stdin.flush()
+            while True:
+                try:
+                    message = pickle.load(proc.stdout)
+                except EOFError:
+                    proc.wait()
+                    errors.seek(0)
+                    tail = errors.read().decode(errors="replace").strip()[-2000:]
+                    raise IngestError(
+                        f"{self.path}: the reading process stopped (exit {proc.returncode})"
+                        + (f": {tail}" if tail else "")
+                    ) from None
+                if message[0] == "segment":
+                    tables = {Role(role): _load(file) for role, file in message[2].items()}
+                    yield tables
+                    del tables
+                    try:
+                        proc.stdin.write(b"\x01")  # taken: the child may read one more
+                        proc.stdin.flush()
+                    except BrokenPipeError:
+                        pass  # the child is gone: the next load says why
+                elif message[0] == "done":
+                    self.report, self.n_segments = message[1], message[2]
+                    return
+                else:
+                    raise message[1]
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            for pipe in (proc.stdin, proc.stdout):
+                with contextlib.suppress(BrokenPipeError):
+                    pipe.close()
+            proc.wait()
+            errors.close()
+            shutil.rmtree(spool, ignore_errors=True)
+
+
+def _send(stdout: IO[bytes], message: tuple[Any, ...]) -> None:
+    pickle.dump(message, stdout, protocol=pickle.HIGHEST_PROTOCOL)
+    stdout.flush()
+
+
+def _write(table: pa.Table, file: Path) -> str:
+    with pa.OSFile(str(file), "wb") as sink, pa.ipc.new_file(sink, table.schema) as writer:
+        writer.write_table(table)
+    return str(file)
+
+
+def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
+    job = pickle.load(stdin)
+    spool = Path(job["spool"])
+    try:
+        reader = LogReader(
+            job["path"],
+            segment_rows=job["segment_rows"],
+            mapping=job["mapping"],
+            sha256=job["sha256"],
+        )
+        segments = reader.segments()
+        k = 0
+        while True:
+            if k >= job["ahead"] and not stdin.read(1):
+                return 0  # the parent is gone
+            segment = next(segments, None)
+            if segment is None:
+                break
+            files = {
+                role.value: _write(table, spool / f"{k}-{role.value}.arrow")
+                for role, table in segment.items()
+            }
+            del segment
+            _send(stdout, ("segment", k, files))
+            k += 1
+    except Exception as exc:  # handed to the parent, which raises it
+        try:
+            pickle.loads(pickle.dumps(exc))
+        except Exception:  # not picklable: its type and message then
+            exc = IngestError(f"{job['path']}: {type(exc).__name__}: {exc}")
+        _send(stdout, ("error", exc))
+        return 1
+    _send(stdout, ("done", reader.report, reader.n_segments))
+    return 0
+
+
+if __name__ == "__main__":
+    # The answers go on a copy of stdout; whatever else writes to fd 1 lands on stderr.
+    answers = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.exit(_serve(sys.stdin.buffer, answers))

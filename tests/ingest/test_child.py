@@ -1,0 +1,65 @@
+"""A log read by a child process (ingest.child.ChildReader): the same segments and
+report as a LogReader, its errors raised here as themselves, its death said clearly."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+
+import pytest
+
+from ingest.child import ChildReader
+from ingest.errors import IngestError, UnreadableLogError
+from ingest.reader import LogReader
+from tests.store.test_store import write_shift
+
+SEGMENT_ROWS = 4_000
+
+
+@pytest.fixture(scope="module")
+def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_shift(tmp_path_factory.mktemp("child") / "shift.mcap", parts=12, seed=3)
+
+
+def test_child_gives_the_same_segments_and_report(log: Path) -> None:
+    here = LogReader(log, segment_rows=SEGMENT_ROWS)
+    there = ChildReader(log, segment_rows=SEGMENT_ROWS, ahead=1)
+    assert there.sha256 == here.sha256
+    mine = list(here.segments())
+    theirs = list(there.segments())
+    assert len(mine) == len(theirs) == here.n_segments == there.n_segments >= 3
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.keys() == b.keys()
+        for role in a:
+            assert b[role].equals(a[role], check_metadata=True), role
+    assert there.report == here.report
+
+
+def test_child_errors_are_raised_as_themselves(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x89MCAX0\r\n" + bytes(200))
+    with pytest.raises(UnreadableLogError, match=r"bad\.mcap: not an MCAP file") as got:
+        list(ChildReader(bad).segments())
+    assert got.value.source == str(bad) and got.value.reason.startswith("not an MCAP")
+    with pytest.raises(UnreadableLogError, match="no such file"):
+        ChildReader(tmp_path / "missing.mcap")  # checked here, before any child starts
+
+
+def _children() -> list[int]:
+    out = []
+    for task in Path(f"/proc/{os.getpid()}/task").glob("*/children"):
+        out += [int(c) for c in task.read_text().split()]
+    return out
+
+
+def test_a_dead_child_is_said_and_leaves_no_spool(log: Path) -> None:
+    before = set(Path("/dev/shm").glob("posetrail-segments-*"))
+    reader = ChildReader(log, segment_rows=SEGMENT_ROWS, ahead=1)
+    segments = reader.segments()
+    next(segments)
+    for pid in _children():
+        os.kill(pid, signal.SIGKILL)
+    with pytest.raises(IngestError, match=r"shift.mcap: the reading process stopped \(exit -9\)"):
+        list(segments)
+    assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
