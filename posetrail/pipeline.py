@@ -276,7 +276,16 @@ def process_log(
         # With a spare core the recording is written by a child process that imports
         # rerun now, while this one reads, and encodes the recording while this one
         # writes the last Parquet files.
-        recorder = RecordingWorker.start() if recording and workers > 1 else None
+        recorder = None
+        if recording and workers > 1:
+            recorder = RecordingWorker.start(
+                warm_up={
+                    "parts": out.PARTS,
+                    "features": out.FEATURES,
+                    "programs": out.PROGRAMS,
+                    "path_samples": display_schema,
+                }
+            )
         try:
             try:
                 for k, segment in enumerate(reader.segments()):

@@ -22,7 +22,8 @@ def test_worker_writes_the_same_recording(tmp_path: Path, tables: Tables) -> Non
     (tmp_path / "here").mkdir()
     (tmp_path / "there").mkdir()
     here = write_recording(tmp_path / "here/shift.rrd", **tables.kwargs(), lineage=LINEAGE)
-    worker = RecordingWorker.start()
+    schemas = {name: table.schema for name, table in tables.kwargs().items()}
+    worker = RecordingWorker.start(warm_up=schemas)  # a first, empty recording, discarded
     try:
         worker.send(tmp_path / "there/shift.rrd", **tables.kwargs(), lineage=LINEAGE)
         answer = worker.wait()
