@@ -4,10 +4,12 @@ A ``/tf`` channel from ``robot_state_publisher`` repeats one shape: the same tra
 with the same frame names, in every message. The byte layout of a TFMessage follows from
 its frame names alone, so every message that shares a layout with an already parsed one
 (same length, same name bytes at the same offsets) is decoded by gathering its stamps and
-doubles at known offsets — no Python per message. A channel may interleave a few layouts
-(``map → odom`` at 2 Hz between the arm's links at 250 Hz): each is found once. Messages
-that fit no layout (or come after 16 layouts and 16 irregular ones) go to the per-message
-decoder.
+doubles at known offsets — no Python per message. Each message's CDR body is gathered
+once, as rows padded to whole 8-byte words: its name bytes are compared a word at a time
+and its doubles (8-aligned in CDR) are read in place, as strided columns of that gather.
+A channel may interleave a few layouts (``map → odom`` at 2 Hz between the arm's links
+at 250 Hz): each is found once. Messages that fit no layout (or come after 16 layouts
+and 16 irregular ones) go to the per-message decoder.
 
 Layout after the 4-byte encapsulation header (CDR alignment counts from there)::
 
@@ -33,8 +35,10 @@ from .schema import SCHEMAS, Role
 __all__ = ["decode_tf_columnar"]
 
 U8 = npt.NDArray[np.uint8]
+U64 = npt.NDArray[np.uint64]
 I64 = npt.NDArray[np.int64]
 F64 = npt.NDArray[np.float64]
+Bool = npt.NDArray[np.bool_]
 
 MAX_LAYOUTS: Final = 16
 MAX_ODD: Final = 16  # irregular messages looked at before the rest goes per message
@@ -100,71 +104,147 @@ def _layout(payload: bytes) -> _Layout | None:
     )
 
 
-def _matches(rows: U8, layout: _Layout) -> npt.NDArray[np.bool_]:
-    """Which messages (rows of their whole bytes) have the layout's counts and names."""
-    ok = np.ones(rows.shape[0], bool)
-    for off, expect in layout.check:
-        want = np.frombuffer(expect, np.uint8)
-        ok &= (rows[:, off : off + want.size] == want).all(axis=1)
-    return ok
-
-
-class TfBatch(NamedTuple):
-    """Decoded rows of the messages that fit one layout, message-major."""
-
-    order: I64  # a global message order key of each row (for message-order output)
-    log_time: I64
-    stamp: I64
-    link: npt.NDArray[np.int32]  # code of each row's (parent, child) in ``links``
-    values: F64  # (rows, 7): x y z (m), qx qy qz qw
-
-
 Piece = tuple[U8, I64, I64, I64]
 
 
-def _decode_layout(
-    rows: U8, log_times: I64, idx: I64, layout: _Layout, base: int, links: dict[Link, int]
-) -> TfBatch:
-    """Stamps and doubles of messages that fit ``layout``, from their bytes ``rows``."""
-    m, k = idx.size, len(layout.stamp_at)
-    stamp = np.empty((m, k), np.int64)
-    values = np.empty((m, k, 7), np.float64)
-    for j in range(k):  # per transform of the layout: a few per message
-        s, v = layout.stamp_at[j], layout.values_at[j]
-        head = np.ascontiguousarray(rows[:, s : s + 8]).view("<u4")
-        stamp[:, j] = head[:, 0].view(np.int32).astype(np.int64) * _NS + head[:, 1]
-        values[:, j] = np.ascontiguousarray(rows[:, v : v + 56]).view("<f8")
-    codes = np.array([links.setdefault(pc_, len(links)) for pc_ in layout.links], np.int32)
-    return TfBatch(
-        np.repeat(idx + base, k),
-        np.repeat(log_times[idx], k),
-        stamp.ravel(),
-        np.tile(codes, m),
-        values.reshape(m * k, 7),
-    )
+class _Words(NamedTuple):
+    """A layout's checks as 8-byte words of the CDR body (after the encapsulation header)."""
+
+    width: int  # body bytes gathered per message, a whole number of words
+    cols: tuple[int, ...]  # the words holding checked bytes
+    mask: tuple[int, ...]  # which of their bytes are checked
+    want: tuple[int, ...]  # and what those bytes must be
 
 
-def _layouts(piece: Piece, base: int, links: dict[Link, int]) -> tuple[list[TfBatch], I64]:
-    buf, starts, lengths, log_times = piece
-    left = np.arange(starts.size, dtype=np.int64)
-    odd: list[int] = []  # messages no layout describes: the per-message decoder's
-    batches: list[TfBatch] = []
+def _words(layout: _Layout) -> _Words:
+    width = _align(layout.size - _HEAD, 8)
+    want = np.zeros(width, np.uint8)
+    mask = np.zeros(width, np.uint8)
+    for off, expect in layout.check:
+        at = off - _HEAD
+        want[at : at + len(expect)] = np.frombuffer(expect, np.uint8)
+        mask[at : at + len(expect)] = 0xFF
+    m64, w64 = mask.view("<u8"), want.view("<u8")
+    cols = np.flatnonzero(m64)
+    return _Words(width, tuple(cols.tolist()), tuple(m64[cols].tolist()), tuple(w64[cols].tolist()))
+
+
+def _body_rows(buf: U8, starts: I64, layout: _Layout, words: _Words) -> U8:
+    """Every message's CDR body as one row of ``words.width`` bytes; the bytes past a
+    message's end are the next record's (or zero at the end of the buffer): never read."""
+    at = starts + _HEAD
+    over = at + words.width > buf.size
+    if not over.any():
+        return gather_rows(buf, at, words.width)
+    rows = np.zeros((at.size, words.width), np.uint8)
+    inside = ~over
+    rows[inside] = gather_rows(buf, at[inside], words.width)
+    rows[over, : layout.size - _HEAD] = gather_rows(buf, at[over], layout.size - _HEAD)
+    return rows
+
+
+def _fits(rows: U8, words: _Words) -> Bool:
+    """Which messages have the layout's counts and names, a word at a time."""
+    r64 = rows.view("<u8")
+    ok = np.ones(rows.shape[0], bool)
+    for col, mask, want in zip(words.cols, words.mask, words.want, strict=True):
+        ok &= (r64[:, col] & np.uint64(mask)) == np.uint64(want)
+    return ok
+
+
+class _Found(NamedTuple):
+    """The messages of one piece that fit one layout, and their gathered bodies."""
+
+    layout: _Layout
+    hit: I64  # message indices within the piece, increasing
+    rows: U8  # (len(hit), width) CDR bodies
+
+
+def _layouts(piece: Piece) -> tuple[list[_Found], I64]:
+    """The layouts of a piece's messages, and the messages no layout describes (for the
+    per-message decoder)."""
+    buf, starts, lengths, _ = piece
+    todo = np.ones(starts.size, bool)
+    odd: list[int] = []
+    found: list[_Found] = []
     for _ in range(MAX_LAYOUTS + MAX_ODD):
+        left = np.flatnonzero(todo)
         if left.size == 0:
             break
         i = int(left[0])
         layout = _layout(buf[starts[i] : starts[i] + lengths[i]].tobytes())
         if layout is None:
             odd.append(i)
-            left = left[1:]
+            todo[i] = False
             continue
         same = left[lengths[left] == layout.size]
-        rows = gather_rows(buf, starts[same], layout.size)  # one gather per layout
-        fits = _matches(rows, layout)
-        hit = same[fits]
-        batches.append(_decode_layout(rows[fits], log_times, hit, layout, base, links))
-        left = np.setdiff1d(left, hit, assume_unique=True)
-    return batches, np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
+        words = _words(layout)
+        rows = _body_rows(buf, starts[same], layout, words)  # one gather per layout
+        fits = _fits(rows, words)
+        if fits.all():
+            hit = same
+        else:
+            hit, rows = same[fits], rows[fits]
+        found.append(_Found(layout, hit, rows))
+        todo[hit] = False
+    rest = np.concatenate([np.asarray(odd, np.int64), np.flatnonzero(todo)])
+    return found, np.sort(rest)
+
+
+class _Rows(NamedTuple):
+    """Decoded TRANSFORMS rows of one piece, in message order (transforms in wire order)."""
+
+    log_time: I64
+    stamp: I64
+    link: npt.NDArray[np.int32]  # code of each row's (parent, child)
+    v: F64  # (7, rows): x y z (mm), qw qx qy qz (normalised)
+
+
+def _decode(piece: Piece, found: list[_Found], links: dict[Link, int], lost: Counter[str]) -> _Rows:
+    """The rows of every message that fits a layout; a message with any non-finite or
+    non-unit transform is lost whole, with its first failing transform's reason."""
+    log_times = piece[3]
+    per_msg = np.zeros(log_times.size, np.int64)  # transforms of each decoded message
+    for f in found:
+        per_msg[f.hit] = len(f.layout.links)
+    first_row = np.cumsum(per_msg) - per_msg
+    n = int(per_msg.sum())
+    log_t = np.repeat(log_times, per_msg)
+    stamp = np.empty(n, np.int64)
+    link = np.empty(n, np.int32)
+    v = np.empty((7, n))
+    bad = np.zeros(log_times.size, bool)  # messages lost
+    non_finite = np.zeros(log_times.size, bool)  # ... and why: their first failing transform
+    for f in found:
+        f64, u32 = f.rows.view("<f8"), f.rows.view("<u4")
+        for j, (s_at, v_at, pc_) in enumerate(
+            zip(f.layout.stamp_at, f.layout.values_at, f.layout.links, strict=True)
+        ):
+            at = first_row[f.hit] + j
+            s, b = (s_at - _HEAD) // 4, (v_at - _HEAD) // 8  # CDR alignment: in place
+            stamp[at] = u32[:, s].view(np.int32).astype(np.int64) * _NS + u32[:, s + 1]
+            link[at] = links.setdefault(pc_, len(links))
+            # one column at a time: numpy's loops are slow over a short inner axis
+            x, y, z = (f64[:, b + k] * wk.MM_PER_M for k in range(3))
+            qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
+            norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+            for k, col in enumerate((x, y, z)):
+                v[k, at] = col
+            for k, col in enumerate((qw, qx, qy, qz)):
+                v[3 + k, at] = col / norm
+            finite = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+            # NaN and ±inf norms fail the comparison too
+            fail = ~(finite & (np.abs(norm - 1.0) <= _UNIT_TOL))
+            if fail.any():
+                first = fail & ~bad[f.hit]
+                non_finite[f.hit[first]] = ~finite[first]
+                bad[f.hit[fail]] = True
+    if not bad.any():
+        return _Rows(log_t, stamp, link, v)
+    lost["non-finite coordinates"] += int(np.count_nonzero(bad & non_finite))
+    lost["orientation is not a unit quaternion"] += int(np.count_nonzero(bad & ~non_finite))
+    keep = ~np.repeat(bad, per_msg)
+    return _Rows(log_t[keep], stamp[keep], link[keep], v[:, keep])
 
 
 def decode_tf_columnar(
@@ -174,73 +254,35 @@ def decode_tf_columnar(
     messages lost among them, and the pieces of the messages left for the per-message
     decoder. A message with any non-finite or non-unit transform is lost whole, with the
     per-message decoder's reason."""
-    batches: list[TfBatch] = []
+    got: list[_Rows] = []
     rest: list[Piece] = []
-    base = 0
+    lost: Counter[str] = Counter()
     links: dict[Link, int] = {}  # every (parent, child) of the call, coded once
     for piece in pieces:
-        got, left = _layouts(piece, base, links)
-        batches.extend(got)
+        found, left = _layouts(piece)
+        if found:
+            got.append(_decode(piece, found, links, lost))
         if left.size:
             buf, starts, lengths, log_times = piece
             rest.append((buf, starts[left], lengths[left], log_times[left]))
-        base += piece[1].size
-    lost: Counter[str] = Counter()
     schema = SCHEMAS[Role.TRANSFORM]
-    if not batches:
+    if not got:
         return schema.empty_table(), lost, rest
-    order = np.concatenate([b.order for b in batches])
-    log_t = np.concatenate([b.log_time for b in batches])
-    stamp = np.concatenate([b.stamp for b in batches])
-    v = np.concatenate([b.values for b in batches])
-    link = np.concatenate([b.link for b in batches])
-    pos = v[:, :3] * wk.MM_PER_M
-    q = v[:, 3:7]
-    norm = np.sqrt((q * q).sum(axis=1))
-    finite: npt.NDArray[np.bool_] = np.asarray(np.isfinite(pos).all(axis=1), bool)
-    unit = np.isfinite(norm) & (np.abs(norm - 1.0) <= _UNIT_TOL)
-    good = finite & unit
-    if not good.all():
-        # A message is lost whole; its reason is its first failing transform's.
-        bad = np.flatnonzero(~good)
-        first = np.unique(order[bad], return_index=True)[1]
-        why = np.where(finite[bad[first]], 1, 0)
-        lost["non-finite coordinates"] += int(np.count_nonzero(why == 0))
-        lost["orientation is not a unit quaternion"] += int(np.count_nonzero(why == 1))
-        keep = ~np.isin(order, order[bad])
-        order, log_t, stamp, pos, q, norm = (
-            order[keep],
-            log_t[keep],
-            stamp[keep],
-            pos[keep],
-            q[keep],
-            norm[keep],
-        )
-        link = link[keep]
-    q = q / norm[:, None]
-    sort = np.argsort(order, kind="stable")
-    k = sort.size
-    names = list(links)
-    code = pa.array(link[sort])
-    parent = pa.DictionaryArray.from_arrays(code, pa.array([n[0] for n in names]))
-    child = pa.DictionaryArray.from_arrays(code, pa.array([n[1] for n in names]))
-    table = pa.table(
-        {
-            "log_time_ns": log_t[sort],
-            "stamp_ns": stamp[sort],
-            "parent_frame": parent.cast(pa.string()),
-            "child_frame": child.cast(pa.string()),
-            "x_mm": pos[sort, 0],
-            "y_mm": pos[sort, 1],
-            "z_mm": pos[sort, 2],
-            "qw": q[sort, 3],
-            "qx": q[sort, 0],
-            "qy": q[sort, 1],
-            "qz": q[sort, 2],
-            "topic": pa.DictionaryArray.from_arrays(
-                pa.array(np.zeros(k, dtype=np.int32)), pa.array([topic])
-            ).cast(pa.string()),
-        },
-        schema=schema,
+    rows = (
+        got[0]
+        if len(got) == 1
+        else _Rows(*(np.concatenate(c, axis=-1) for c in zip(*got, strict=True)))
     )
-    return table, lost, rest
+    n = rows.log_time.size
+    names = list(links)
+    code = pa.array(rows.link, pa.int32())
+    cols: dict[str, pa.Array | npt.NDArray[np.generic]] = {
+        "log_time_ns": rows.log_time,
+        "stamp_ns": rows.stamp,
+        "parent_frame": pa.array([p for p, _ in names], pa.string()).take(code),
+        "child_frame": pa.array([c for _, c in names], pa.string()).take(code),
+    }
+    for k, name in enumerate(("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")):
+        cols[name] = rows.v[k]
+    cols["topic"] = pa.repeat(topic, n) if n else pa.array([], pa.string())
+    return pa.table(cols, schema=schema), lost, rest
