@@ -6,14 +6,15 @@ in width as well as value. The template is taken from one payload of the piece (
 tokenizer in Python): the literal text between the ten values, and after which colon
 each value starts. For every payload the colons are found once, with numpy over the
 whole chunk buffer; a payload with the template's number of colons has its value spans
-where the template says, and it is *regular* when every literal sits, byte for byte,
-between them. Numbers are then parsed by Arrow where they lie (a string array over the
-chunk buffer whose elements are the literals and values, all but the numbers null →
-float64 / int64: correctly rounded, as Python's ``float``), after checks that reduce
-what Arrow accepts to JSON's grammar (no ``+1``, ``01``, ``.5``, ``1.``, ``1.e5``,
-``inf``; ``NaN``, ``Infinity``, ``-Infinity`` as Python's ``json`` reads them; an integer
-``-0`` is 0, not -0.0). A frame id with an escape, a quote or a control byte is not
-regular. Whatever is not regular is left to the caller.
+where the template says. Its bytes are then one string array over the chunk buffer, 22
+segments a message (literal, value, …, literal, the gap to the next message), no copy:
+it is *regular* when every literal segment equals the template's, byte for byte (one
+Arrow comparison), and its numbers are parsed by Arrow where they lie (the other
+segments null → float64 / int64: correctly rounded, as Python's ``float``), after
+checks that reduce what Arrow accepts to JSON's grammar (no ``+1``, ``01``, ``.5``,
+``1.``, ``1.e5``, ``inf``; ``NaN``, ``Infinity``, ``-Infinity`` as Python's ``json``
+reads them; an integer ``-0`` is 0, not -0.0). A frame id with an escape, a quote or a
+control byte is not regular. Whatever is not regular is left to the caller.
 """
 
 from __future__ import annotations
@@ -148,93 +149,76 @@ def template(payload: bytes) -> Template | None:
     )
 
 
-_PAD = 64  # a buffer shorter than this is padded (the 16-byte windows)
+_PAD = 64  # a buffer shorter than this is padded
+_SEGS = 22  # a message's segments: literal 0, value 0, …, value 9, literal 10, the gap
+_LITS = slice(0, 21, 2)
 
 
 class _Plan(NamedTuple):
     """What a template's scan needs as arrays: per value (byte order) its colon and gap,
-    the literal lengths, the 16-byte windows that cover the literals (which literal,
-    offset from its start, masks and expected words), where in them each value's first
-    four bytes and last byte are, the rows of the numbers (sec, nsec, x … qw) and of the
-    frame id, and the segments of the numbers in a message's 21 (literal, value, …,
-    literal) segments."""
+    the literal lengths, the rows of the numbers (sec, nsec, x … qw) and of the frame
+    id, and their segments among a message's 22."""
 
     after: npt.NDArray[np.int64]
     gap1: npt.NDArray[np.int64]
     litlen: npt.NDArray[np.int64]
-    wlit: npt.NDArray[np.int64]
-    woff: npt.NDArray[np.int64]
-    wmask: npt.NDArray[np.uint64]  # (windows, 2)
-    want: npt.NDArray[np.uint64]
-    head: npt.NDArray[np.int64]  # window whose bytes 12..15 are value j's first four
-    last: npt.NDArray[np.int64]  # window, half and shift of value j's last byte
-    last_half: npt.NDArray[np.int64]
-    last_shift: npt.NDArray[np.uint64]
     nums: npt.NDArray[np.int64]
     frame: int
     int_segs: npt.NDArray[np.int64]  # segment of sec, nsec
     float_segs: npt.NDArray[np.int64]  # segment of x y z qx qy qz qw
-    int_valid: Mask  # (21,) which segments the int cast reads
+    lit_valid: Mask  # (22,) which segments are literals
+    int_valid: Mask  # which segments the int cast reads
     float_valid: Mask
 
 
 @functools.lru_cache(maxsize=64)
 def _plan(tpl: Template) -> _Plan:
-    """Literal j is read with the byte before it (value j - 1's last) and the four after
-    it (value j's first): 16-byte windows from that range's start, the last one ending
-    at its end. Every window of a candidate whose values have widths >= 0 lies inside
-    the buffer (the first literal is at least 13 bytes: ``{"frame_id":"``)."""
-    wlit: list[int] = []
-    woff: list[int] = []
-    masks: list[bytes] = []
-    wants: list[bytes] = []
-    head: list[int] = []
-    last: list[tuple[int, int]] = []
-    nv = len(tpl.lits) - 1
-    for j, lit in enumerate(tpl.lits):
-        n = len(lit)
-        lo, hi = (-1 if j else 0), (n + 4 if j < nv else n)
-        offs = [*range(lo, hi - 16, 16), hi - 16]
-        for o in offs:
-            rel = range(o, o + 16)
-            masks.append(bytes(255 if 0 <= r < n else 0 for r in rel))
-            wants.append(bytes(lit[r] if 0 <= r < n else 0 for r in rel))
-            wlit.append(j)
-            woff.append(o)
-        if j:
-            last.append((len(wlit) - len(offs), -1 - offs[0]))
-        if j < nv:
-            head.append(len(wlit) - 1)
-
-    def words(rows: list[bytes]) -> npt.NDArray[np.uint64]:
-        return np.frombuffer(b"".join(rows), dtype="<u8").reshape(-1, 2).astype(np.uint64)
-
     slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
     int_segs = np.asarray([2 * slot[i] + 1 for i in _INTS], dtype=np.int64)
     float_segs = np.asarray([2 * slot[i] + 1 for i in _FLOATS], dtype=np.int64)
-    int_valid = np.zeros(2 * nv + 1, dtype=bool)
-    int_valid[int_segs] = True
-    float_valid = np.zeros(2 * nv + 1, dtype=bool)
-    float_valid[float_segs] = True
+    valid = np.zeros((3, _SEGS), dtype=bool)
+    valid[0, _LITS] = True
+    valid[1, int_segs] = True
+    valid[2, float_segs] = True
     return _Plan(
         np.asarray(tpl.after_colon, dtype=np.int64),
         np.asarray(tpl.gap, dtype=np.int64) + 1,
         np.asarray([len(x) for x in tpl.lits], dtype=np.int64),
-        np.asarray(wlit, dtype=np.int64),
-        np.asarray(woff, dtype=np.int64),
-        words(masks),
-        words(wants),
-        np.asarray(head, dtype=np.int64),
-        np.asarray([w for w, _ in last], dtype=np.int64),
-        np.asarray([q // 8 for _, q in last], dtype=np.int64),
-        np.asarray([8 * (q % 8) for _, q in last], dtype=np.uint64),
         np.asarray([slot[i] for i in (*_INTS, *_FLOATS)], dtype=np.int64),
         slot[_FRAME],
         int_segs,
         float_segs,
-        int_valid,
-        float_valid,
+        valid[0],
+        valid[1],
+        valid[2],
     )
+
+
+_expected: dict[Template, pa.Array] = {}
+
+
+def _literals(tpl: Template, k: int, kind: pa.DataType) -> pa.Array:
+    """The template's literals as the literal segments of ``k`` messages (the other
+    segments null): what :func:`pc.equal` compares a chunk's segments with. Kept per
+    template for the largest ``k`` asked so far, sliced."""
+    have = _expected.get(tpl)
+    if have is None or len(have) < _SEGS * k:
+        n = max(k, 2 * len(have) // _SEGS if have is not None else 1024)
+        one = np.zeros(_SEGS, dtype=np.int64)
+        one[_LITS] = [len(x) for x in tpl.lits]
+        off = np.zeros(_SEGS * n + 1, dtype=np.int32)
+        np.cumsum(np.tile(one, n), out=off[1:])
+        bits = np.packbits(np.tile(_plan(tpl).lit_valid, n), bitorder="little")
+        have = pa.Array.from_buffers(
+            pa.string(),
+            _SEGS * n,
+            [pa.py_buffer(bits), pa.py_buffer(off), pa.py_buffer(b"".join(tpl.lits) * n)],
+        )
+        if len(_expected) > 64:
+            _expected.clear()
+        _expected[tpl] = have
+    out = have.slice(0, _SEGS * k)
+    return out if kind == out.type else out.cast(kind)
 
 
 def _cast(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
@@ -245,7 +229,7 @@ def _cast(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
         got = pc.cast(arr, kind)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
         pass
-    else:  # no nulls: the values buffer as it is (to_numpy would import pandas)
+    else:  # the values buffer as it is (to_numpy would import pandas)
         return np.frombuffer(got.buffers()[1], dtype=dtype, count=len(got), offset=got.offset * 8)
     n = len(arr)
     if n == 1:
@@ -263,9 +247,7 @@ def _special(buf: U8, starts: I64, widths: I64) -> Mask:
     return out
 
 
-def _numbers_ok(
-    buf: U8, starts: I64, widths: I64, head: npt.NDArray[np.uint64], last: npt.NDArray[np.uint64]
-) -> Mask:
+def _numbers_ok(buf: U8, starts: I64, widths: I64, head: npt.NDArray[np.uint32], last: U8) -> Mask:
     """(9, m) spans of sec, nsec, x … qw (``head`` their first four bytes, ``last``
     their last byte): the checks that, with Arrow accepting the span, make it a JSON
     number: an optional minus, a digit, no leading zero, a digit last
@@ -287,32 +269,35 @@ def _numbers_ok(
     return np.asarray(ok.all(axis=0), dtype=bool)
 
 
-def _offsets(lstart: I64, vstart: I64, end: int) -> tuple[pa.DataType, pa.Buffer]:
-    """The offsets of the candidates' bytes as 21 segments a message (literal 0, value 0,
-    literal 1, …, value 9, literal 10 and the gap to the next message), ending at
-    ``end``: a string array over the chunk buffer with them has each number as an element
-    (no copy of the bytes). Boundaries must not decrease (the caller makes sure)."""
+def _segments(lstart: I64, vstart: I64, e0: I64) -> tuple[pa.DataType, pa.Buffer]:
+    """The offsets of the candidates' bytes as 22 segments a message (literal 0, value
+    0, literal 1, …, value 9, literal 10, the gap to the next message): a string array
+    over the chunk buffer with them has each literal and each value as an element, with
+    no copy of the bytes. Boundaries must not decrease (the caller makes sure)."""
     k = lstart.shape[1]
-    off = np.empty(21 * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
-    grid = off[:-1].reshape(k, 21)
-    grid[:, 0::2] = lstart.T
-    grid[:, 1::2] = vstart.T
+    end = int(e0[-1])
+    off = np.empty(_SEGS * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
+    grid = off[:-1].reshape(k, _SEGS)
+    grid[:, 0:21:2] = lstart.T
+    grid[:, 1:21:2] = vstart.T
+    grid[:, 21] = e0
     off[-1] = end
     return pa.large_string() if end >= 2**31 else pa.string(), pa.py_buffer(off)
 
 
-def _numbers(
-    data: pa.Buffer,
-    offsets: tuple[pa.DataType, pa.Buffer],
-    valid: Mask,
-    kind: pa.DataType,
-    ok: Mask,
-) -> np.ndarray:
-    """The ``valid`` (k, 21) segments cast to ``kind`` (the others skipped as nulls);
-    ``ok`` as in :func:`_cast`."""
-    bits = pa.py_buffer(np.packbits(valid.ravel(), bitorder="little"))
-    arr = pa.Array.from_buffers(offsets[0], valid.size, [bits, offsets[1], data])
-    return _cast(arr, kind, ok.ravel()).reshape(valid.shape)
+def _view(
+    data: pa.Buffer, segs: tuple[pa.DataType, pa.Buffer], k: int, valid: Mask | None = None
+) -> pa.Array:
+    """The ``k`` messages' segments as a string array, those not ``valid`` (k, 22) null."""
+    bits = None if valid is None else pa.py_buffer(np.packbits(valid.ravel(), bitorder="little"))
+    return pa.Array.from_buffers(segs[0], _SEGS * k, [bits, segs[1], data])
+
+
+def _bits(arr: pa.Array) -> Mask:
+    """The values of a boolean array (whatever its nulls hide) as numpy bools."""
+    raw = np.frombuffer(arr.buffers()[1], dtype=np.uint8)
+    out = np.unpackbits(raw, count=arr.offset + len(arr), bitorder="little")[arr.offset :]
+    return np.asarray(out.view(bool), dtype=bool)
 
 
 def _dot_e(buf: U8) -> I64:
@@ -339,7 +324,6 @@ def scan(
         buf = np.concatenate([buf, np.zeros(_PAD, dtype=np.uint8)])
     plan = _plan(tpl)
     ends = starts + lengths
-    w128 = np.ndarray(shape=(buf.size - 15,), dtype="V16", buffer=buf, strides=(1,))
     colon = np.flatnonzero(buf == _COLON)
     lo = np.searchsorted(colon, starts)
     idx = np.flatnonzero(np.searchsorted(colon, ends) - lo == tpl.colons)
@@ -352,33 +336,8 @@ def scan(
     lstart[-1] = e0 - plan.litlen[-1]
     width = lstart[1:] - vstart  # value j ends where literal j + 1 begins
     good = (vstart[0] - s0 == plan.litlen[0]) & (width >= 0).all(axis=0)
-    # in buffer order, apart (the segments of the cast must not go back)
-    if idx.size > 1:
+    if idx.size > 1:  # in buffer order, apart: the segments never go back
         good[1:] &= s0[1:] >= np.maximum.accumulate(e0[:-1])
-    if not good.all():  # the windows of the others now lie inside the buffer
-        keep = np.flatnonzero(good)
-        idx, s0, e0, vstart, lstart, width = (
-            idx[keep],
-            s0[keep],
-            e0[keep],
-            vstart[:, keep],
-            lstart[:, keep],
-            width[:, keep],
-        )
-    k = idx.size
-    if k == 0:
-        return regular, *_none()
-    at = lstart[plan.wlit]
-    at += plan.woff[:, None]
-    np.minimum(at, w128.size - 1, out=at)  # a last value of width 0 at the buffer's end
-    got = w128[at].view("<u8").reshape(-1, k, 2)
-    lo_w, hi_w = got[:, :, 0], got[:, :, 1]
-    good = ((lo_w & plan.wmask[:, 0, None]) == plan.want[:, 0, None]).all(axis=0)
-    good &= ((hi_w & plan.wmask[:, 1, None]) == plan.want[:, 1, None]).all(axis=0)
-    head = hi_w[plan.head] >> np.uint64(32)
-    last = got[plan.last[:, None], np.arange(k)[None, :], plan.last_half[:, None]]
-    last >>= plan.last_shift[:, None]
-    last &= np.uint64(0xFF)
     # "1.e5" and "1.E5": Arrow takes them, JSON does not (a frame id with one of them
     # is left to the caller too).
     hits = _dot_e(buf)
@@ -388,69 +347,65 @@ def scan(
         good[at1[inside]] = False
     if not good.all():
         keep = np.flatnonzero(good)
-        idx, e0, vstart, lstart, width, head, last = (
+        idx, e0, vstart, lstart, width = (
             idx[keep],
             e0[keep],
             vstart[:, keep],
             lstart[:, keep],
             width[:, keep],
-            head[:, keep],
-            last[:, keep],
         )
     k = idx.size
     if k == 0:
         return regular, *_none()
+    data = pa.py_buffer(buf)
+    segs = _segments(lstart, vstart, e0)
+    # Every literal byte for byte (Arrow compares the literal segments with the
+    # template's), every number's first four bytes and last byte.
+    same = pc.equal(
+        _view(data, segs, k, np.broadcast_to(plan.lit_valid, (k, _SEGS))),
+        _literals(tpl, k, segs[0]),
+    )
+    good = _bits(same).reshape(k, _SEGS)[:, _LITS].all(axis=1)
     vs, w = vstart[plan.nums], width[plan.nums]
-    good = _numbers_ok(buf, vs, w, head[plan.nums], last[plan.nums])
+    w32 = np.ndarray(shape=(buf.size - 3,), dtype="<u4", buffer=buf, strides=(1,))
+    at = np.minimum(vs, w32.size - 1)
+    head = w32[at]
+    if int(vs.max()) > w32.size - 1:  # a number within 3 bytes of the buffer's end
+        head >>= (8 * (vs - at)).astype(np.uint32)
+    last = buf[vs + w - 1]
+    good &= _numbers_ok(buf, vs, w, head, last)
     # The frame ids of the good ones, one Arrow string array.
     named = np.flatnonzero(good)
-    fs, fw = vstart[plan.frame, named], width[plan.frame, named]
-    m = named.size
-    off = np.zeros(m + 1, dtype=np.int64)
-    np.cumsum(fw, out=off[1:])
-    total = int(off[-1])
-    if m and fw.min() == fw.max():  # one width (the usual: one frame id)
-        raw = buf[(fs[:, None] + np.arange(fw[0])).ravel()]
-    else:
-        raw = buf[np.arange(total, dtype=np.int64) + np.repeat(fs - off[:-1], fw)]
-    fine = np.ones(m, dtype=bool)
+    frames = _view(data, segs, k).take(arrow(named * _SEGS + 2 * plan.frame + 1))
+    raw = np.frombuffer(frames.buffers()[2] or b"", dtype=np.uint8)
+    fo = np.frombuffer(frames.buffers()[1], dtype=np.int32, count=len(frames) + 1)
+    fine = np.ones(named.size, dtype=bool)
     bad_byte = (raw < 32) | (raw == 34) | (raw == 92)  # a JSON string without escapes
     if bad_byte.any():
-        fine[np.searchsorted(off, np.flatnonzero(bad_byte), side="right") - 1] = False
-    offsets = pa.py_buffer(off.astype(np.int32))
-    frames = pa.StringArray.from_buffers(m, offsets, pa.py_buffer(raw))
+        fine[np.searchsorted(fo, np.flatnonzero(bad_byte), side="right") - 1] = False
     try:
         frames.validate(full=True)
     except pa.ArrowInvalid:  # invalid UTF-8: the frames Python's decoder rejects
-        for r in range(m):
+        for r in range(named.size):
             try:
-                raw[off[r] : off[r + 1]].tobytes().decode("utf-8")
+                raw[fo[r] : fo[r + 1]].tobytes().decode("utf-8")
             except UnicodeDecodeError:
                 fine[r] = False
-        frames = pa.StringArray.from_buffers(
-            m,
-            offsets,
-            pa.py_buffer(raw),
-            pa.py_buffer(np.packbits(fine, bitorder="little")),
-            int((~fine).sum()),
-        )
     good[named[~fine]] = False
     # The numbers of the good ones, cast where they lie in the chunk buffer.
-    data = pa.py_buffer(buf)
-    offsets = _offsets(lstart, vstart, int(e0[-1]))
-    ok = np.ones((k, 21), dtype=bool)
-    got_i = _numbers(data, offsets, good[:, None] & plan.int_valid, pa.int64(), ok)
-    got_f = _numbers(data, offsets, good[:, None] & plan.float_valid, pa.float64(), ok)
-    # An integer -0 is Python's int 0, hence +0.0; Arrow reads the text as -0.0.
-    neg0 = (w[2:] == 2) & ((head[plan.nums[2:]] & 0xFFFF) == 0x302D)
-    if neg0.any():
-        got_f[:, plan.float_segs] = np.where(neg0.T, 0.0, got_f[:, plan.float_segs])
+    ok = np.ones(_SEGS * k, dtype=bool)
+    ints = _cast(_view(data, segs, k, good[:, None] & plan.int_valid), pa.int64(), ok)
+    floats = _cast(_view(data, segs, k, good[:, None] & plan.float_valid), pa.float64(), ok)
     if not ok.all():
-        good &= ok.all(axis=1)
+        good &= ok.reshape(k, _SEGS).all(axis=1)
     sel = np.flatnonzero(good)
-    ints = got_i[sel[None, :], plan.int_segs[:, None]]
-    floats = got_f[sel[:, None], plan.float_segs[None, :]]
-    if sel.size < m:
+    sec_nsec = ints.reshape(k, _SEGS)[sel[None, :], plan.int_segs[:, None]]
+    # An integer -0 is Python's int 0, hence +0.0; Arrow reads the text as -0.0.
+    neg0 = (w[len(_INTS) :] == 2) & ((head[len(_INTS) :] & 0xFFFF) == 0x302D)
+    v = floats.reshape(k, _SEGS)[sel[:, None], plan.float_segs[None, :]]
+    if neg0.any():
+        v[neg0.T[sel]] = 0.0
+    if sel.size < named.size:
         frames = frames.filter(arrow(good[named]))
     regular[idx[sel]] = True
-    return regular, ints[0], ints[1], frames, floats
+    return regular, sec_nsec[0], sec_nsec[1], frames, v
