@@ -46,7 +46,7 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,22 +68,20 @@ from correct.solvers.fit import (
     _check_points,
     _cross,
     _flag,
-    _in_chunks,
     _locked,
     _no_reasons,
     _quat_planes,
-    _sigma_known,
-    _weights,
     free_params,
 )
 from correct.solvers.lsq import lsq6
 from correct.solvers.surface_linalg import (
     centring,
-    congruent,
-    congruent_inverse,
+    congruent_fast,
+    congruent_inverse_fast,
     mm,
     mm_t,
     rot_axes,
+    solve_augmented,
 )
 
 __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "surface_mask"]
@@ -97,6 +95,9 @@ _ITERATIONS = 30
 _STEP_ATOL = 1e-6
 _POWER_STEPS = 4
 _NORMAL_MIN = 1e-9
+# Parts per internal batch: half :mod:`correct.solvers.fit`'s, the surface solver's
+# working set per part being larger (measured: 4,096 ~5-8 % faster than 8,192).
+_CHUNK = 4096
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -141,6 +142,7 @@ class _Stats:
     mt: F64  # (3, k, n) measured points
     nn: F64  # (3, k, n) unit normals, 0 for point features
     surf: Bool  # (k, n)
+    all_surface: bool  # every feature of the chunk is a surface point
     any_surface: bool
     any_point: bool
     wsum: F64  # (n,)
@@ -149,36 +151,74 @@ class _Stats:
     cp: F64  # (3, 3, n) Σ w (|p|² I - p pᵀ) over point features
     m1: F64  # (3, n) Σ w m over point features
     m2: F64  # (3, 3, n) Σ w p mᵀ over point features
-    n2: F64  # (3, 3, n) Σ w n nᵀ over surface points
+    e_mat: F64  # (3, 3, n) E = Σ w u uᵀ: Σ w n nᵀ over surface points + Σ w I over points
+    v: F64  # (6, k, n) rows w c (scratch, per evaluation) and w n of the surface points
     known: Bool  # (n,) every used feature has a known sigma
     n_eq: F64  # (n,) equations used: 3 per point, 1 per surface point
 
 
-def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _Stats:
-    w = np.ascontiguousarray(_weights(sig, used).T)
-    surf_t = np.ascontiguousarray(surf.T)
+def _plane_normals(raw: F64 | None, k: int, n: int) -> tuple[F64, Bool]:
+    """:func:`surface_mask` of one chunk on ``(3, k, n)`` planes of the given normals
+    (the same numbers): unit normals (0 for point features) and the ``(k, n)`` flags."""
+    if raw is None:
+        return np.zeros((3, k, n)), np.zeros((k, n), dtype=bool)
+    x, y, z = raw
+    surf = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
+    if surf.all():
+        length = np.sqrt(x * x + y * y + z * z)
+        if np.any(~(length > _NORMAL_MIN)):
+            raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
+        out: F64 = raw / length
+        return out, surf
+    xs, ys, zs = (np.where(surf, c, 0.0) for c in (x, y, z))
+    length = np.sqrt(xs * xs + ys * ys + zs * zs)
+    if np.any(surf & ~(length > _NORMAL_MIN)):
+        raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
+    unit: F64 = np.where(surf, raw / np.where(surf, length, 1.0), 0.0)
+    return unit, surf
+
+
+def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats:
+    """The chunk's planes and feature sums; ``nrm`` the given normals (NaN rows for point
+    features, None: all points)."""
+    sig_t, used_t = sig.T, used.T
+    known = np.asarray(np.all((sig_t > 0.0) | ~used_t, axis=0), dtype=bool)
+    # :func:`~correct.solvers.fit._weights` on the transposed planes
+    inv_var = 1.0 / np.where(sig_t > 0.0, np.maximum(sig_t, _SIGMA_FLOOR_MM), 1.0) ** 2
+    w = np.where(used_t, np.where(known, inv_var, 1.0), 0.0)
     nt = np.ascontiguousarray(nom.transpose(2, 1, 0))
     mt = np.ascontiguousarray(meas.transpose(2, 1, 0))
-    nnt = np.ascontiguousarray(nn.transpose(2, 1, 0))
-    wpt = np.where(surf_t, 0.0, w)
-    ws = np.where(surf_t, w, 0.0)
-    n = w.shape[1]
-    any_point = bool(np.any(~surf_t & (w > 0.0)))
+    k, n = w.shape
+    raw = None if nrm is None else np.ascontiguousarray(nrm.transpose(2, 1, 0))
+    nnt, surf_t = _plane_normals(raw, k, n)
+    all_surface = bool(surf_t.all())
+    if all_surface:
+        wpt, ws = np.zeros_like(w), w
+        any_point = False
+        n_eq = used_t.sum(axis=0, dtype=np.float64)
+    else:
+        wpt = np.where(surf_t, 0.0, w)
+        ws = np.where(surf_t, w, 0.0)
+        any_point = bool(np.any(~surf_t & (w > 0.0)))
+        n_eq = np.sum(np.where(used_t, np.where(surf_t, 1.0, 3.0), 0.0), axis=0)
     s1, m1 = np.zeros((3, n)), np.zeros((3, n))
-    s2, m2, n2 = np.zeros((3, 3, n)), np.zeros((3, 3, n)), np.zeros((3, 3, n))
-    wsn = ws * nnt
-    for i in range(3):
-        if any_point:  # else every point sum is 0
+    s2, m2 = np.zeros((3, 3, n)), np.zeros((3, 3, n))
+    v = np.empty((6, k, n))
+    wsn = v[3:]
+    np.multiply(ws, nnt, out=wsn)
+    e_mat = np.einsum("ikn,jkn->ijn", wsn, nnt)  # Σ w n nᵀ over surface points
+    wp = wpt.sum(axis=0)
+    if any_point:  # else every point sum is 0
+        for i in range(3):
             wpn_i = wpt * nt[i]
             s1[i] = wpn_i.sum(axis=0)
             m1[i] = _dot(wpt, mt[i])
-        for j in range(3):
-            if any_point:
+            for j in range(3):
                 m2[i, j] = _dot(wpn_i, mt[j])
-            if j <= i:
-                if any_point:
+                if j <= i:
                     s2[i, j] = s2[j, i] = _dot(wpn_i, nt[j])
-                n2[i, j] = n2[j, i] = _dot(wsn[i], nnt[j])
+        for i in range(3):
+            e_mat[i, i] += wp
     cp = -s2
     tr = s2[0, 0] + s2[1, 1] + s2[2, 2]
     for i in range(3):
@@ -190,54 +230,71 @@ def _stats(nom: F64, meas: F64, sig: F64, nn: F64, surf: Bool, used: Bool) -> _S
         mt=mt,
         nn=nnt,
         surf=surf_t,
+        all_surface=all_surface,
         any_surface=bool(np.any(surf_t & (w > 0.0))),
         any_point=any_point,
         wsum=w.sum(axis=0),
-        wp=wpt.sum(axis=0),
+        wp=wp,
         s1=s1,
         cp=cp,
         m1=m1,
         m2=m2,
-        n2=n2,
-        known=_sigma_known(sig, used),
-        n_eq=np.asarray(np.sum(np.where(used, np.where(surf, 1.0, 3.0), 0.0), axis=1)),
+        e_mat=e_mat,
+        v=v,
+        known=known,
+        n_eq=n_eq,
     )
 
 
-def _normal_equations(
-    st: _Stats, angles: F64, t: F64, *, identity: bool = False
-) -> tuple[F64, F64]:
-    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``
-    (at the identity, ``angles = t = 0``, when ``identity``); the Gauss-Newton step is
-    ``H⁻¹ g``.
+def _augmented(st: _Stats, rot: F64 | None, t: F64) -> F64:
+    """The body-frame normal equations at ``(R, t)`` (``rot`` None: the identity) as
+    :func:`~correct.solvers.surface_linalg.solve_augmented` takes them, ``(7, 6, n)``:
+    ``H = [[C, D], [Dᵀ, E]]`` in rows 0-5 (``C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ``,
+    moment ``c = q × u`` and direction ``u`` of every equation, ``u`` fixed in ``{M}``;
+    columns 0-2 and ``E`` in full, the rest unset) and the gradient ``(gc, gu) = -Σ w r
+    (c, u)`` in row 6.
 
-    In the body frame first (:func:`_body_blocks`), then to the parameters
-    (:func:`_to_params`).
+    Surface points: one contraction of the rows ``w c, w n`` with ``c, r`` gives ``C``,
+    ``Dᵀ``, ``gc`` and ``gu`` at once. Point features: closed forms in their moments (at the
+    nominal: ``J``'s lever is ``p``), ``C = Σ w (|p|² I - p pᵀ)``, ``D = [Σ w p]×``,
+    ``gc = Σ w p × q``, ``gu = Σ w (q - p)`` with ``q = Rᵀ (m - t)``.
     """
-    rot, axes = (None, None) if identity else rot_axes(angles)
-    return _to_params(_body_blocks(st, rot, t), rot, axes)
-
-
-_Blocks = tuple[F64, F64, F64, F64, F64]
-
-
-def _body_blocks(st: _Stats, rot: F64 | None, t: F64) -> _Blocks:
-    """Body-frame blocks ``C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ`` ``(3, 3, n)`` and
-    gradients ``gc, gu`` ``(3, n)`` at ``(R, t)`` (moment ``c = q × u`` and direction
-    ``u`` of every equation, ``u`` fixed in ``{M}``; ``rot`` None: the identity)."""
     n = t.shape[1]
-    c_mat = np.zeros((3, 3, n))
-    d_mat = np.zeros((3, 3, n))
-    e_mat = np.zeros((3, 3, n))
-    gc, gu = np.zeros((3, n)), np.zeros((3, n))
+    a = np.empty((7, 6, n))
+    a[3:6, 3:6] = st.e_mat
+    if st.any_surface:
+        if rot is None:
+            q = st.mt
+        else:  # q = Rᵀ m - Rᵀ t (one fused contraction each)
+            q = np.einsum("jin,jkn->ikn", rot, st.mt)
+            q -= np.einsum("jin,jn->in", rot, t)[:, None, :]
+        e = q - st.nt
+        e *= st.nn
+        r = e[0] + e[1]
+        r += e[2]
+        nx, ny, nz = st.nn
+        c = np.empty_like(q)
+        np.multiply(q[1], nz, out=c[0])
+        c[0] -= q[2] * ny
+        np.multiply(q[2], nx, out=c[1])
+        c[1] -= q[0] * nz
+        np.multiply(q[0], ny, out=c[2])
+        c[2] -= q[1] * nx
+        np.multiply(st.ws, c, out=st.v[:3])
+        np.einsum("akn,bkn->abn", st.v, c, out=a[:6, :3])
+        np.einsum("akn,kn->an", st.v, r, out=a[6])
+    else:
+        a[:6, :3] = 0.0
+        a[6] = 0.0
     if st.any_point:
-        c_mat = st.cp.copy()  # points: Σ w (|p|² I - p pᵀ) (at the nominal: J's lever is p)
-        s1 = st.s1  # points: D = [Σ w p]×
-        d_mat[0, 1], d_mat[0, 2], d_mat[1, 2] = -s1[2], s1[1], -s1[0]
-        d_mat[1, 0], d_mat[2, 0], d_mat[2, 1] = s1[2], -s1[1], s1[0]
-        for i in range(3):
-            e_mat[i, i] = st.wp
-        # Points: gc = Σ w p × q, gu = Σ w (q - p) with q = Rᵀ (m - t).
+        a[:3, :3] += st.cp
+        s1 = st.s1  # Dᵀ = -[Σ w p]×
+        a[3, 1] += s1[2]
+        a[3, 2] -= s1[1]
+        a[4, 0] -= s1[2]
+        a[4, 2] += s1[0]
+        a[5, 0] += s1[1]
+        a[5, 1] -= s1[0]
         if rot is None:
             m2r, rt_t, rt_m1 = st.m2, np.zeros((3, n)), st.m1
         else:
@@ -246,64 +303,73 @@ def _body_blocks(st: _Stats, rot: F64 | None, t: F64) -> _Blocks:
             rt_m1 = rot[0] * st.m1[0] + rot[1] * st.m1[1] + rot[2] * st.m1[2]
         gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
         gc -= _cross(st.s1, rt_t)
-        gu = rt_m1 - st.wp * rt_t - st.s1
-    if st.any_surface:
-        _surface_blocks(st, rot, t, c_mat, d_mat, gc, gu)
-        e_mat += st.n2
-    return c_mat, d_mat, e_mat, gc, gu
+        a[6, :3] += gc
+        a[6, 3:] += rt_m1 - st.wp * rt_t - st.s1
+    return a
 
 
-def _to_params(blocks: _Blocks, rot: F64 | None, axes: F64 | None) -> tuple[F64, F64]:
-    """The body-frame blocks to the parameters: ``ω = F dθ`` with the body axes ``F``,
-    ``dt`` in ``{O}`` (``τ = Rᵀ dt``): ``H_θθ = Fᵀ C F``, ``H_θt = Fᵀ D Rᵀ``,
-    ``H_tt = R E Rᵀ``; ``g_θ = Fᵀ gc``, ``g_t = R gu``. Every 3×3 product is one
-    stacked plane product (:func:`~correct.solvers.surface_linalg.mm`); at the identity
-    ``R = I`` and ``F`` is a permutation, so the products are skipped (the same numbers)."""
-    c_mat, d_mat, e_mat, gc, gu = blocks
-    n = gc.shape[1]
+def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64]:
+    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``;
+    the Gauss-Newton step is ``H⁻¹ g``. In the body frame first (:func:`_augmented`), then
+    to the parameters (:func:`_to_params`)."""
+    rot, axes = rot_axes(angles)
+    a = _augmented(st, rot, t)
+    return _to_params(a, rot, axes), _gradient(a, rot, axes)
+
+
+def _gradient(a: F64, rot: F64 | None, axes: F64 | None) -> F64:
+    """``g`` ``(6, n)`` in the parameters of :func:`_augmented`'s: ``g_θ = Fᵀ gc``,
+    ``g_t = R gu``."""
+    gc, gu = a[6, :3], a[6, 3:]
+    g = np.empty((6, a.shape[2]))
+    if rot is None or axes is None:
+        g[:3] = gc[_IDENTITY_AXES]
+        g[3:] = gu
+    else:
+        g[:3] = axes[:, 0] * gc[0] + axes[:, 1] * gc[1] + axes[:, 2] * gc[2]
+        g[3:] = rot[:, 0] * gu[0] + rot[:, 1] * gu[1] + rot[:, 2] * gu[2]
+    return g
+
+
+def _to_params(a: F64, rot: F64 | None, axes: F64 | None) -> F64:
+    """:func:`_augmented`'s normal matrix in the parameters: ``ω = F dθ`` with the body
+    axes ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``): ``H_θθ = Fᵀ C F``, ``H_θt = Fᵀ D Rᵀ``,
+    ``H_tt = R E Rᵀ``. Every 3×3 product is one stacked plane product
+    (:func:`~correct.solvers.surface_linalg.mm`); at the identity ``R = I`` and ``F`` is
+    a permutation, so the products are skipped (the same numbers)."""
+    n = a.shape[2]
+    c_mat, e_mat = a[:3, :3], a[3:6, 3:6]
+    d_mat = a[3:6, :3].transpose(1, 0, 2)
     h = np.empty((6, 6, n))
-    g = np.empty((6, n))
     if rot is None or axes is None:
         perm = _IDENTITY_AXES  # f_A = x, f_C = z, f_B = y
         h_aa = c_mat[perm][:, perm]
         h_at = d_mat[perm]
         h[3:, 3:] = e_mat
-        g[:3] = gc[perm]
-        g[3:] = gu
     else:
         h_aa = mm(axes, mm_t(c_mat, axes))
         h_at = mm(axes, mm_t(d_mat, rot))
         h[3:, 3:] = mm_t(mm(rot, e_mat), rot)
-        g[:3] = axes[:, 0] * gc[0] + axes[:, 1] * gc[1] + axes[:, 2] * gc[2]
-        g[3:] = rot[:, 0] * gu[0] + rot[:, 1] * gu[1] + rot[:, 2] * gu[2]
-    for a in range(3):
-        for b in range(a + 1):
-            h[a, b] = h[b, a] = h_aa[a, b]
+    for i in range(3):
+        for j in range(i + 1):
+            h[i, j] = h[j, i] = h_aa[i, j]
     h[:3, 3:] = h_at
     h[3:, :3] = h_at.transpose(1, 0, 2)
-    return h, g
+    return h
 
 
-def _body_step(blocks: _Blocks, rot: F64, axes: F64) -> tuple[F64, Bool]:
+def _body_step(a: F64, rot: F64, axes: F64) -> tuple[F64, Bool]:
     """The Gauss-Newton step in the parameters, solved in the body frame (every parameter
     free): ``[[C, D], [Dᵀ, E]] (ω, τ) = (gc, gu)``, then ``dt = R τ`` and ``dθ`` from
     ``ω = Σ_a dθ_a f_a`` — the parameters' step exactly (``J_θ = J_body M`` with ``M``
     invertible), without turning ``H`` to the parameters. ``(6, n)`` step and the
     ``(n,)`` singular flags."""
-    c_mat, d_mat, e_mat, gc, gu = blocks
-    n = gc.shape[1]
-    h = np.empty((6, 6, n))
-    h[:3, :3] = c_mat
-    h[:3, 3:] = d_mat
-    h[3:, :3] = d_mat.transpose(1, 0, 2)
-    h[3:, 3:] = e_mat
-    low, singular = cholesky_planes(h)
-    d = cholesky_solve(low, np.concatenate([gc, gu]))
+    d, singular = solve_augmented(a)
     wx, wy, wz = d[0], d[1], d[2]
     # ω = dA f_A + dC f_C + dB f_B, f_A = (cB, 0, sB), f_C = (-cA sB, sA, cA cB), f_B = y.
     cb, sb, sa = axes[0, 0], axes[0, 2], axes[1, 1]
     ca = axes[1, 2] * cb - axes[1, 0] * sb
-    step = np.empty((6, n))
+    step = np.empty((6, a.shape[2]))
     step[0] = cb * wx + sb * wz
     step[1] = (cb * wz - sb * wx) / ca
     step[2] = wy - sa * step[1]
@@ -314,49 +380,9 @@ def _body_step(blocks: _Blocks, rot: F64, axes: F64) -> tuple[F64, Bool]:
 _IDENTITY_AXES = [0, 2, 1]
 
 
-def _surface_blocks(
-    st: _Stats, rot: F64 | None, t: F64, c_mat: F64, d_mat: F64, gc: F64, gu: F64
-) -> None:
-    """Add the surface points' body-frame blocks and gradients (in place)."""
-    if rot is None:
-        q = st.mt
-    else:  # q = Rᵀ m - Rᵀ t (one fused contraction each: 4x the stacked products)
-        q = np.einsum("jin,jkn->ikn", rot, st.mt)
-        q -= np.einsum("jin,jn->in", rot, t)[:, None, :]
-    e = q - st.nt
-    e *= st.nn
-    r = e[0] + e[1]
-    r += e[2]
-    nx, ny, nz = st.nn
-    c = np.empty_like(q)
-    np.multiply(q[1], nz, out=c[0])
-    c[0] -= q[2] * ny
-    np.multiply(q[2], nx, out=c[1])
-    c[1] -= q[0] * nz
-    np.multiply(q[0], ny, out=c[2])
-    c[2] -= q[1] * nx
-    wc = st.ws * c
-    wr = st.ws * r
-    for i in range(3):
-        for j in range(i + 1):
-            v = _dot(wc[i], c[j])
-            c_mat[i, j] += v
-            if i != j:
-                c_mat[j, i] += v
-        for j in range(3):
-            d_mat[i, j] += _dot(wc[i], st.nn[j])
-        gc[i] += _dot(wc[i], r)
-        gu[i] += _dot(wr, st.nn[i])
-
-
 def _dot(a: F64, b: F64) -> F64:
     """``Σ_k a[k] b[k]`` of ``(k, n)`` arrays (einsum fuses it: 3× a multiply-and-sum)."""
     out: F64 = np.einsum("kn,kn->n", a, b)
-    return out
-
-
-def _transpose(m: F64) -> F64:
-    out: F64 = np.ascontiguousarray(m.transpose(1, 0, 2))
     return out
 
 
@@ -385,12 +411,21 @@ def _scale(st: _Stats) -> tuple[F64, F64]:
     return np.asarray(radius), centre
 
 
-def _scales(st: _Stats, radius: F64) -> F64:
-    """``(6, n)`` the scaling of :func:`_scaled` as a congruence ``s_i s_j``."""
+def _scales(st: _Stats, radius: F64) -> tuple[F64, F64]:
+    """``(n,)`` the scaling of :func:`_scaled` as a congruence ``s_i s_j``: ``s`` of the
+    angles and of the translations."""
     inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
     root = 1.0 / np.sqrt(np.where(st.wsum > 0.0, st.wsum, 1.0))
-    return np.concatenate([np.broadcast_to(inv * root, (3, radius.size)),
-                           np.broadcast_to(root, (3, radius.size))])  # fmt: skip
+    return inv * root, root
+
+
+def _converged(step: F64, x: F64) -> Bool:
+    """``(n,)`` every parameter's step is below :data:`_STEP_ATOL` (relative)."""
+    small = np.abs(x)
+    small += 1.0
+    small *= _STEP_ATOL
+    out: Bool = np.all(np.abs(step) <= small, axis=0)
+    return out
 
 
 def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
@@ -445,15 +480,17 @@ def _largest_eigenvalue(h: F64, keep: Bool) -> F64:
     """Power iteration for the largest eigenvalue of ``h`` on the ``keep`` coordinates."""
     # Start from the column of the largest diagonal entry (its eigenvector's direction
     # dominates there), a few steps then suffice.
-    n = h.shape[2]
-    diag = np.stack([np.where(keep[i], h[i, i], -np.inf) for i in range(6)])
-    col = np.argmax(diag, axis=0)
-    v = np.where(keep, np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :], 0.0)
-    lam = np.zeros(n)
+    every = bool(keep.all())
+    diag = np.einsum("iin->in", h)
+    col = np.argmax(diag if every else np.where(keep, diag, -np.inf), axis=0)
+    v = np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :]
+    if not every:
+        v = np.where(keep, v, 0.0)
     for _ in range(_POWER_STEPS):
         hv = np.einsum("ijn,jn->in", h, v)
         lam = np.sqrt(np.einsum("in,in->n", hv, hv))
-        v = hv / np.where(lam > 0.0, lam, 1.0)
+        lam[~(lam > 0.0)] = 1.0
+        v = np.divide(hv, lam, out=hv)
     hv = np.einsum("ijn,jn->in", h, v)
     return np.asarray(np.einsum("in,in->n", v, hv))
 
@@ -502,7 +539,12 @@ def lsq_surface(
     """
     nom, meas, sig = _check_points(nominal, measured, sigma_mm)
     n, k, _ = nom.shape
-    nn, surf = surface_mask(normal, (n, k))
+    nrm = None
+    if normal is not None:  # unit normals and surface flags per chunk (:func:`_stats`)
+        nrm = np.asarray(normal, dtype=np.float64)
+        if nrm.shape != (n, k, 3):
+            raise InputShapeError("normal", f"shape {(n, k, 3)} (NaN for point features)",
+                                  nrm.shape)  # fmt: skip
     used = _check_mask(mask, (n, k))
     free = free_params(lock)
     fixed: Bool | None = None
@@ -516,12 +558,12 @@ def lsq_surface(
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
     return _in_chunks(
         n,
+        _CHUNK,
         lambda sl: _lsq_surface(
             nom[sl],
             meas[sl],
             sig[sl],
-            nn[sl],
-            surf[sl],
+            None if nrm is None else nrm[sl],
             used[sl],
             free,
             None if fixed is None else fixed[sl],
@@ -531,6 +573,43 @@ def lsq_surface(
             max_condition,
         ),
     )
+
+
+def _in_chunks(n: int, chunk: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
+    """:func:`~correct.solvers.fit._in_chunks` with the batch size ``chunk``: ``solve``
+    over consecutive slices, each chunk's arrays copied into the full-size result while
+    they are still in the cache."""
+    if n <= chunk:
+        return solve(slice(None))
+    joined: dict[str, object] = {}
+    planes: dict[str, npt.NDArray[np.generic]] = {}
+    texts: dict[str, list[str]] = {"reason": [], "notes": []}
+    for lo in range(0, n, chunk):
+        fit = solve(slice(lo, lo + chunk))
+        hi = lo + fit.n_parts
+        for f in dataclasses.fields(PoseFit):
+            value = getattr(fit, f.name)
+            if f.name in texts:
+                texts[f.name].extend(value)
+            elif not isinstance(value, np.ndarray):
+                joined.setdefault(f.name, value)
+            elif f.name in planes or (
+                f.name not in joined and value.ndim > 1 and value.T.flags.c_contiguous
+            ):
+                if f.name not in planes:
+                    planes[f.name] = np.empty((*value.T.shape[:-1], n), dtype=value.dtype)
+                planes[f.name][..., lo:hi] = value.T
+            else:
+                if f.name not in joined:
+                    joined[f.name] = np.empty((n, *value.shape[1:]), dtype=value.dtype)
+                out = joined[f.name]
+                assert isinstance(out, np.ndarray)
+                out[lo:hi] = value
+    for name, plane in planes.items():
+        joined[name] = plane.T
+    for name, values in texts.items():
+        joined[name] = tuple(values)
+    return PoseFit(**joined)  # type: ignore[arg-type]
 
 
 def _start(nom: F64, meas: F64, sig: F64, surf: Bool, used: Bool) -> tuple[F64, F64]:
@@ -550,8 +629,7 @@ def _lsq_surface(
     nom: F64,
     meas: F64,
     sig: F64,
-    nn: F64,
-    surf: Bool,
+    nrm: F64 | None,
     used: Bool,
     free: tuple[bool, ...],
     fixed: Bool | None,
@@ -561,15 +639,15 @@ def _lsq_surface(
     max_condition: float | None,
 ) -> PoseFit:
     n = nom.shape[0]
-    st = _stats(nom, meas, sig, nn, surf, used)
+    st = _stats(nom, meas, sig, nrm, used)
     degenerate = np.zeros(n, dtype=bool)
     reasons = _no_reasons(n)
     _flag(degenerate, reasons, ~(st.wsum > 0.0), "no feature in the fit")
 
     # ---- identifiability at the identity
     zero = np.zeros((3, n))
-    blocks = _body_blocks(st, None, zero)
-    h, g = _to_params(blocks, None, None)
+    aug = _augmented(st, None, zero)
+    h = _to_params(aug, None, None)
     radius, centre = _scale(st)
     candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
     if fixed is not None:
@@ -592,7 +670,7 @@ def _lsq_surface(
     # ---- Gauss-Newton on the solved parameters, from the identity (whose normal
     # equations are at hand) or from the point features' lsq6
     held = ~solved | degenerate[None, :]
-    angles, t = _start(nom, meas, sig, surf, used)
+    angles, t = _start(nom, meas, sig, st.surf.T, used)
     x = np.concatenate([np.where(held[:3], 0.0, angles), np.where(held[3:], 0.0, t)])
     singular = np.zeros(n, dtype=bool)
     low: F64 | None = None
@@ -600,17 +678,19 @@ def _lsq_surface(
         # Every parameter free: the steps solved in the body frame (:func:`_body_step`),
         # the normal matrix turned to the parameters once, at the last iterate.
         rot, axes = rot_axes(x[:3])
-        blocks = _body_blocks(st, rot, x[3:]) if np.any(x) else blocks
+        aug = _augmented(st, rot, x[3:]) if np.any(x) else aug
         for _ in range(iterations):
-            step, singular = _body_step(blocks, rot, axes)
-            step = np.where(singular[None, :], 0.0, step)
+            step, singular = _body_step(aug, rot, axes)
+            if singular.any():
+                step[:, singular] = 0.0
             x = x + step
-            if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
+            if _converged(step, x).all():
                 break
             rot, axes = rot_axes(x[:3])
-            blocks = _body_blocks(st, rot, x[3:])
-        h, g = _to_params(blocks, rot, axes)
+            aug = _augmented(st, rot, x[3:])
+        h = _to_params(aug, rot, axes)
     else:
+        g = _gradient(aug, None, None)
         if np.any(x):
             h, g = _normal_equations(st, x[:3], x[3:])
         for _ in range(iterations):
@@ -619,7 +699,7 @@ def _lsq_surface(
             x = x + step
             # Converged: the next step is of the order of this one squared (or, with
             # residuals, this one times their tiny curvature) — below the rounding floor.
-            if np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x))):
+            if _converged(step, x).all():
                 break  # the last iterate's normal matrix (and its factor) serve the sigmas
             h, g = _normal_equations(st, x[:3], x[3:])
             low = None
@@ -633,7 +713,7 @@ def _lsq_surface(
     # A part still moving after the last iteration has no solution to report: its last
     # iterate can be anywhere (an exactly determined, ill-conditioned fit can wander).
     if iterations > 0:
-        moving = ~np.all(np.abs(step) <= _STEP_ATOL * (1.0 + np.abs(x)), axis=0)
+        moving = ~_converged(step, x)
         _flag(
             degenerate,
             reasons,
@@ -646,15 +726,16 @@ def _lsq_surface(
     if low is None:
         low, sing_final = cholesky_planes(_hold(h, held))
     cov = cholesky_inverse(low)
-    var = np.stack([cov[i, i] for i in range(6)])
-    sigma = np.where(held | sing_final[None, :], np.nan, np.sqrt(np.maximum(var, 0.0)))
+    var = np.einsum("iin->in", cov)
+    sigma = np.sqrt(np.maximum(var, 0.0))
+    sigma[held | sing_final[None, :]] = np.nan
     sigma[:, ~st.known] = np.nan
     rot, axes = rot_axes(np.nan_to_num(angles))
     tmat = centring(rot, axes, centre, solved)
-    scale = _scales(st, radius)
-    hs = congruent(h, tmat, scale)  # Tᵀ H T, scaled
+    s_rot, s_t = _scales(st, radius)
+    hs = congruent_fast(h, tmat, s_rot, s_t)  # Tᵀ H T, scaled
     # (Tᵀ H T)⁻¹ = T⁻¹ H⁻¹ T⁻ᵀ, T⁻¹ = T with the shift's sign flipped.
-    inv_s = congruent_inverse(cov, tmat, 1.0 / scale)
+    inv_s = congruent_inverse_fast(cov, tmat, 1.0 / s_rot, 1.0 / s_t)
     hs_held = hs
     if held.any():
         keep = ~held[:, None, :] & ~held[None, :, :]
@@ -692,48 +773,69 @@ def _assemble(
     condition: F64,
 ) -> PoseFit:
     bad = degenerate
-    angles = np.where(bad, np.nan, np.where(solved[:3], angles, 0.0))
-    t = np.where(bad, np.nan, np.where(solved[3:], t, 0.0))
-    # ``rot`` is at the iterate, whose held angles are 0: the rotation of ``angles``.
-    rot = np.where(bad, np.nan, rot)
+    any_bad = bool(bad.any())
+    if not solved.all():
+        angles = np.where(solved[:3], angles, 0.0)
+        t = np.where(solved[3:], t, 0.0)
+    if any_bad:
+        angles = np.where(bad, np.nan, angles)
+        t = np.where(bad, np.nan, t)
+        # ``rot`` is at the iterate, whose held angles are 0: the rotation of ``angles``.
+        rot = np.where(bad, np.nan, rot)
     fitted = np.einsum("ijn,jkn->ikn", rot, st.nt)
     fitted += t[:, None]
-    residual = st.mt - fitted
+    residual = np.subtract(st.mt, fitted, out=fitted)
     # A surface point: the signed distance along the fitted normal R n, and the foot of
     # the measured point on the fitted face.
     rn = np.einsum("ijn,jkn->ikn", rot, st.nn)
-    dist = np.sum(residual * rn, axis=0)
-    residual = np.where(st.surf[None], dist[None] * rn, residual)
+    dist = np.einsum("ikn,ikn->kn", residual, rn)
+    if st.all_surface:
+        residual = np.multiply(rn, dist[None], out=rn)
+    else:
+        residual = np.where(st.surf[None], dist[None] * rn, residual)
     fitted = st.mt - residual
-    size = np.sqrt(np.sum(residual * residual, axis=0))
-    residual_mm = np.where(st.surf, dist, size)
+    size = np.sqrt(np.einsum("ikn,ikn->kn", residual, residual))
+    residual_mm = dist if st.all_surface else np.where(st.surf, dist, size)
     used_t = used.T
+    every = bool(used_t.all())
+    count = used_t.sum(axis=0)
     n_solved = solved.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         r2 = size * size
-        fit_rms = np.sqrt(np.sum(np.where(used_t, r2, 0.0), axis=0) / used_t.sum(axis=0))
-        chi = np.sum(np.where(used_t, r2 / np.maximum(sig.T, _SIGMA_FLOOR_MM) ** 2, 0.0), 0)
+        chi_terms = r2 / np.maximum(sig.T, _SIGMA_FLOOR_MM) ** 2
+        if every:
+            fit_rms = np.sqrt(np.sum(r2, axis=0) / count)
+            chi = np.sum(chi_terms, 0)
+            fit_max = np.max(size, axis=0)
+        else:
+            fit_rms = np.sqrt(np.sum(np.where(used_t, r2, 0.0), axis=0) / count)
+            chi = np.sum(np.where(used_t, chi_terms, 0.0), 0)
+            fit_max = np.max(np.where(used_t, size, -np.inf), axis=0, initial=-np.inf)
         dof = st.n_eq - n_solved
         chi2 = np.where(st.known & (dof > 0), chi / np.maximum(dof, 1), np.nan)
-    fit_max = np.max(np.where(used_t, size, -np.inf), axis=0, initial=-np.inf)
-    none = bad | (used_t.sum(axis=0) == 0)
+    none = bad | (count == 0)
+    any_none = any_bad or (not every and bool(none.any()))
+    if any_none:
+        fit_rms = np.where(none, np.nan, fit_rms)
+        fit_max = np.where(none, np.nan, fit_max)
+        chi2 = np.where(none, np.nan, chi2)
     return PoseFit(
         method=Method.SURFACE,
         rotation=rot.transpose(2, 0, 1),
         translation=t.T,
         angles=angles.T,
         quat_wxyz=_quat_planes(angles).T,
-        sigma=np.where(bad[:, None], np.nan, sigma.T),
+        sigma=np.where(bad[:, None], np.nan, sigma.T) if any_bad else sigma.T,
         degenerate=bad.copy(),
-        reason=tuple(np.where(bad, reasons, "").tolist()),
+        reason=tuple(np.where(bad, reasons, "").tolist()) if any_bad else ("",) * bad.size,
         fitted=fitted.transpose(2, 1, 0),
         residual=residual.transpose(2, 1, 0),
         residual_mm=residual_mm.T,
-        fit_rms_mm=np.where(none, np.nan, fit_rms),
-        fit_max_mm=np.where(none, np.nan, fit_max),
+        fit_rms_mm=fit_rms,
+        fit_max_mm=fit_max,
         outlier=~used,
         condition=condition,
-        chi2_reduced=np.where(none, np.nan, chi2),
+        chi2_reduced=chi2,
         locked=_locked(free),
         solved=np.ascontiguousarray((solved & ~bad[None, :]).T),
         notes=("",) * bad.size,

@@ -110,3 +110,97 @@ def congruent_inverse(h: F64, k: F64, scale: F64) -> F64:
     out[3:, 3:] = v
     scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
     return scaled
+
+
+def solve_augmented(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
+    """``x`` ``(p, n)`` with ``H x = g`` and the ``(n,)`` singular flags, from ``a``
+    ``(p + 1, p, n)``: ``H``'s lower triangle in rows ``0..p-1``, ``gᵀ`` in row ``p``.
+
+    The Cholesky factor of the augmented matrix ``[[H, g], [gᵀ, ·]]`` by columns (a
+    column below the diagonal is one contraction over the earlier columns): its last row
+    is ``L⁻¹ g``, so the forward substitution comes with the factor; then the back
+    substitution. The pivot test of :func:`~correct.linalg.cholesky_planes` (a pivot at
+    or below ``rtol`` times the largest diagonal entry: singular, its pivot taken as 1).
+    ``a`` is not modified.
+    """
+    p, _, n = a.shape[0] - 1, a.shape[1], a.shape[2]
+    low = np.empty_like(a)
+    scale = a[0, 0].copy()
+    for i in range(1, p):
+        np.maximum(scale, a[i, i], out=scale)
+    singular = ~(scale > 0.0)
+    limit = rtol * scale
+    for j in range(p):
+        d = a[j, j] - np.einsum("kn,kn->n", low[j, :j], low[j, :j]) if j else a[j, j]
+        bad = ~(d > limit)
+        ljj = low[j, j]
+        if bad.any():
+            singular |= bad
+            np.sqrt(np.where(bad, 1.0, d), out=ljj)
+        else:
+            np.sqrt(d, out=ljj)
+        col = low[j + 1 :, j]
+        if j:
+            np.subtract(a[j + 1 :, j], np.einsum("ikn,kn->in", low[j + 1 :, :j], low[j, :j]),
+                        out=col)  # fmt: skip
+        else:
+            col[...] = a[j + 1 :, j]
+        col *= 1.0 / ljj
+    x = np.empty((p, n))
+    for i in reversed(range(p)):
+        if i + 1 < p:
+            acc = low[p, i] - np.einsum("kn,kn->n", low[i + 1 : p, i], x[i + 1 :])
+            np.divide(acc, low[i, i], out=x[i])
+        else:
+            np.divide(low[p, i], low[i, i], out=x[i])
+    return x, singular
+
+
+def congruent_fast(h: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
+    """:func:`congruent` with the scaling per block (``s`` is ``s_rot`` for the angles and
+    ``s_t`` for the translations, as :func:`~correct.solvers.surface._scales` has it):
+    ``Tᵀ h T`` by four stacked 3×3 products, written scaled into one ``(6, 6, n)``."""
+    h_aa, h_ta, h_tt = h[:3, :3], h[3:, :3], h[3:, 3:]
+    kt = k.transpose(1, 0, 2)
+    htk = mm(h_tt, k)  # (H_tt K)[j, a]
+    x = mm(kt, h_ta)  # (Kᵀ H_tθ)[a, b]; H_θt K is its transpose
+    v = mm(kt, htk)  # Kᵀ H_tt K
+    v -= x
+    v -= x.transpose(1, 0, 2)
+    v += h_aa
+    out = np.empty_like(h)
+    ss = s_rot * s_rot
+    for a in range(3):
+        for b in range(a + 1):
+            np.multiply(v[a, b], ss, out=out[a, b])
+            out[b, a] = out[a, b]
+    ta = h_ta - htk  # (H_tθ - H_tt K)[j, a]
+    ta *= s_rot * s_t
+    out[3:, :3] = ta
+    out[:3, 3:] = ta.transpose(1, 0, 2)
+    np.multiply(h_tt, s_t * s_t, out=out[3:, 3:])
+    return out
+
+
+def congruent_inverse_fast(c: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
+    """:func:`congruent_inverse` with the scaling per block (``s_rot``, ``s_t`` the
+    reciprocals of :func:`congruent_fast`'s): ``T c Tᵀ``, ``T = [[I, 0], [K, I]]``."""
+    c_aa, c_at, c_ta, c_tt = c[:3, :3], c[:3, 3:], c[3:, :3], c[3:, 3:]
+    kc = mm(k, c_aa)  # (K C_θθ)[j, b]
+    y = mm(k, c_at)  # K C_θt; C_tθ Kᵀ is its transpose
+    v = mm_t(kc, k)  # K C_θθ Kᵀ
+    v += y
+    v += y.transpose(1, 0, 2)
+    v += c_tt
+    out = np.empty_like(c)
+    np.multiply(c_aa, s_rot * s_rot, out=out[:3, :3])
+    ta = c_ta + kc
+    ta *= s_rot * s_t
+    out[3:, :3] = ta
+    out[:3, 3:] = ta.transpose(1, 0, 2)
+    ss = s_t * s_t
+    for a in range(3):
+        for b in range(a + 1):
+            np.multiply(v[a, b], ss, out=out[3 + a, 3 + b])
+            out[3 + b, 3 + a] = out[3 + a, 3 + b]
+    return out
