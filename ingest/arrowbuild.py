@@ -18,7 +18,15 @@ import pyarrow as pa
 Mask = npt.NDArray[np.bool_]
 I64 = npt.NDArray[np.int64]
 
-__all__ = ["bools", "empty_table", "int64_values", "numbers", "strings_of", "table_from_rows"]
+__all__ = [
+    "bools",
+    "empty_table",
+    "int64_values",
+    "numbers",
+    "strings_of",
+    "table_from_columns",
+    "table_from_rows",
+]
 
 
 def int64_values(column: pa.ChunkedArray | pa.Array) -> I64:
@@ -92,11 +100,24 @@ def _column(values: list[Any], kind: pa.DataType) -> pa.Array:
     raise TypeError(f"no buffer builder for {kind}")  # callers fall back to pyarrow
 
 
+def _flat_table(columns: dict[str, list[Any]], schema: pa.Schema) -> pa.Table:
+    """TypeError where a field is not flat (string, number, boolean)."""
+    return pa.Table.from_arrays([_column(columns[f.name], f.type) for f in schema], schema=schema)
+
+
+def table_from_columns(columns: dict[str, list[Any]], schema: pa.Schema) -> pa.Table:
+    """``pa.Table.from_pydict(columns, schema=schema)`` for flat schemas (strings,
+    numbers, booleans); any other field type goes through pyarrow's own converter."""
+    try:
+        return _flat_table(columns, schema)
+    except TypeError:
+        return pa.Table.from_pydict(columns, schema=schema)
+
+
 def table_from_rows(rows: Sequence[dict[str, Any]], schema: pa.Schema) -> pa.Table:
     """``pa.Table.from_pylist(rows, schema=schema)`` for flat schemas (strings, numbers,
     booleans); any other field type goes through pyarrow's own converter."""
     try:
-        cols = [_column([r.get(f.name) for r in rows], f.type) for f in schema]
+        return _flat_table({f.name: [r.get(f.name) for r in rows] for f in schema}, schema)
     except TypeError:
         return pa.Table.from_pylist(list(rows), schema=schema)
-    return pa.Table.from_arrays(cols, schema=schema)

@@ -29,6 +29,7 @@ import numpy.typing as npt
 import pyarrow as pa
 
 from . import wellknown as wk
+from .arrowbuild import empty_table, numbers, strings_of
 from .fastscan import gather_rows
 from .schema import SCHEMAS, Role
 
@@ -267,22 +268,23 @@ def decode_tf_columnar(
             rest.append((buf, starts[left], lengths[left], log_times[left]))
     schema = SCHEMAS[Role.TRANSFORM]
     if not got:
-        return schema.empty_table(), lost, rest
+        return empty_table(schema), lost, rest
     rows = (
         got[0]
         if len(got) == 1
         else _Rows(*(np.concatenate(c, axis=-1) for c in zip(*got, strict=True)))
     )
+    # Built from buffers (ingest.arrowbuild): pa.array / pa.table of numpy import pandas.
     n = rows.log_time.size
     names = list(links)
-    code = pa.array(rows.link, pa.int32())
-    cols: dict[str, pa.Array | npt.NDArray[np.generic]] = {
-        "log_time_ns": rows.log_time,
-        "stamp_ns": rows.stamp,
-        "parent_frame": pa.array([p for p, _ in names], pa.string()).take(code),
-        "child_frame": pa.array([c for _, c in names], pa.string()).take(code),
+    code = numbers(rows.link, pa.int32())
+    cols: dict[str, pa.Array] = {
+        "log_time_ns": numbers(rows.log_time, pa.int64()),
+        "stamp_ns": numbers(rows.stamp, pa.int64()),
+        "parent_frame": strings_of([p for p, _ in names]).take(code),
+        "child_frame": strings_of([c for _, c in names]).take(code),
     }
     for k, name in enumerate(("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")):
-        cols[name] = rows.v[k]
-    cols["topic"] = pa.repeat(topic, n) if n else pa.array([], pa.string())
-    return pa.table(cols, schema=schema), lost, rest
+        cols[name] = numbers(rows.v[k], pa.float64())
+    cols["topic"] = strings_of([topic]).take(numbers(np.zeros(n, np.int32), pa.int32()))
+    return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema), lost, rest

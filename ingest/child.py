@@ -37,6 +37,7 @@ from typing import IO, TYPE_CHECKING, Any
 import pyarrow as pa
 
 from ingest.errors import IngestError
+from ingest.pandas_probe import pandas_withheld
 from ingest.reader import FileReport, LogReader
 from ingest.schema import Role
 
@@ -186,4 +187,6 @@ if __name__ == "__main__":
     # The answers go on a copy of stdout; whatever else writes to fd 1 lands on stderr.
     answers = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)
-    sys.exit(_serve(sys.stdin.buffer, answers))
+    with pandas_withheld():
+        code = _serve(sys.stdin.buffer, answers)
+    sys.exit(code)

@@ -24,6 +24,7 @@ from mcap.records import Schema
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
+from .arrowbuild import empty_table, table_from_columns
 from .cdr_flat import flat_decoder
 from .cdr_joints import cdr_joint_state_by_layout
 from .cdr_tf import decode_tf_columnar
@@ -418,7 +419,7 @@ def decode_channel(
         order = np.argsort(np.concatenate([part.row_msg, which[row_msg]]), kind="stable")
         tables.append(pa.concat_tables([part.table, table]).take(pa.array(order)))
     if not tables:
-        return Decoded(SCHEMAS[role].empty_table(), lost, n_slow)
+        return Decoded(empty_table(SCHEMAS[role]), lost, n_slow)
     return Decoded(pa.concat_tables(tables) if len(tables) > 1 else tables[0], lost, n_slow)
 
 
@@ -444,7 +445,7 @@ def _decode_slow(
         parse = _PARSERS[message_encoding](schema_name, schema_data)
     except Exception as exc:  # a broken schema loses the whole channel, with the reason
         lost[f"schema '{schema_name}' unusable: {type(exc).__name__}: {exc}"] = len(payloads)
-        return schema.empty_table(), lost, np.empty(0, np.int64)
+        return empty_table(schema), lost, np.empty(0, np.int64)
     style = _STYLE[message_encoding]
     scale = wk.MM_PER_M if role in wk.METRE_ROLES else 1.0
     extract = _EXTRACT[role]
@@ -472,5 +473,5 @@ def _decode_slow(
         for name in names:
             columns[name] = []
     columns["topic"] = [topic] * len(rows)
-    table = pa.Table.from_pydict(columns, schema=schema)
+    table = table_from_columns(columns, schema)  # from_pydict would import pandas
     return table, lost, np.asarray(row_msg, dtype=np.int64)

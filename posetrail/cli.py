@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ingest.errors import IngestError, UnreadableLogError
+from ingest.pandas_probe import pandas_withheld
 
 from . import __version__
 from .errors import PosetrailError, UsageError
@@ -447,7 +448,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help(sys.stderr)
             return EXIT_USAGE
-        code = _COMMANDS[args.command](args)
+        with pandas_withheld():  # pyarrow's pandas probe: 0.23 s of nothing
+            code = _COMMANDS[args.command](args)
     except UsageError as exc:
         print(f"posetrail: error: {exc}", file=sys.stderr)
         code = EXIT_USAGE

@@ -19,6 +19,7 @@ arrives (the parent failed, or was killed) exits having written nothing.
 from __future__ import annotations
 
 import contextlib
+import importlib.abc
 import json
 import os
 import struct
@@ -218,5 +219,16 @@ def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
     return 0
 
 
+class _WithoutPandas(importlib.abc.MetaPathFinder):
+    """rerun and pyarrow look for pandas objects, importing pandas to do so (0.23 s);
+    the child is handed none, so it refuses the import (pyarrow then answers "no")."""
+
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> None:
+        if name == "pandas" or name.startswith("pandas."):
+            raise ImportError("no pandas in the recording worker")
+
+
 if __name__ == "__main__":
+    if "pandas" not in sys.modules:
+        sys.meta_path.insert(0, _WithoutPandas())
     sys.exit(_serve(sys.stdin.buffer, sys.stdout.buffer))
