@@ -46,15 +46,15 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from correct.errors import InputShapeError
-from correct.linalg import cholesky_inverse, cholesky_solve
 from correct.linalg import cholesky_planes_stacked as cholesky_planes
+from correct.linalg import cholesky_solve
 from correct.schema import Method
 from correct.solvers.fit import (
     _SIGMA_FLOOR_MM,
@@ -68,6 +68,7 @@ from correct.solvers.fit import (
     _check_points,
     _cross,
     _flag,
+    _in_chunks,
     _locked,
     _no_reasons,
     _quat_planes,
@@ -78,10 +79,13 @@ from correct.solvers.surface_linalg import (
     centring,
     congruent_fast,
     congruent_inverse_fast,
+    factor,
+    inverse,
     mm,
     mm_t,
     rot_axes,
     solve_augmented,
+    solve_factored,
 )
 
 __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "surface_mask"]
@@ -93,11 +97,11 @@ _ITERATIONS = 30
 # A relative step (rad, mm) below which Gauss-Newton stops: the next one, of the order of
 # this one squared (or this one times the residuals' tiny curvature), is below 1e-11.
 _STEP_ATOL = 1e-6
+# A relative step below which the next one is expected to converge (its square, times
+# the residuals' curvature, is far below _STEP_ATOL).
+_NEAR_ATOL = 1e-3
 _POWER_STEPS = 4
 _NORMAL_MIN = 1e-9
-# Parts per internal batch: half :mod:`correct.solvers.fit`'s, the surface solver's
-# working set per part being larger (measured: 4,096 ~5-8 % faster than 8,192).
-_CHUNK = 4096
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -152,7 +156,7 @@ class _Stats:
     m1: F64  # (3, n) Σ w m over point features
     m2: F64  # (3, 3, n) Σ w p mᵀ over point features
     e_mat: F64  # (3, 3, n) E = Σ w u uᵀ: Σ w n nᵀ over surface points + Σ w I over points
-    v: F64  # (6, k, n) rows w c (scratch, per evaluation) and w n of the surface points
+    v: F64  # (6, k, n) rows √w c (scratch, per evaluation) and √w n of the surface points
     known: Bool  # (n,) every used feature has a known sigma
     n_eq: F64  # (n,) equations used: 3 per point, 1 per surface point
 
@@ -181,11 +185,15 @@ def _plane_normals(raw: F64 | None, k: int, n: int) -> tuple[F64, Bool]:
 def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats:
     """The chunk's planes and feature sums; ``nrm`` the given normals (NaN rows for point
     features, None: all points)."""
-    sig_t, used_t = sig.T, used.T
-    known = np.asarray(np.all((sig_t > 0.0) | ~used_t, axis=0), dtype=bool)
-    # :func:`~correct.solvers.fit._weights` on the transposed planes
-    inv_var = 1.0 / np.where(sig_t > 0.0, np.maximum(sig_t, _SIGMA_FLOOR_MM), 1.0) ** 2
-    w = np.where(used_t, np.where(known, inv_var, 1.0), 0.0)
+    every = bool(used.all())
+    if every and bool((sig > 0.0).all()):  # :func:`~correct.solvers.fit._weights`
+        known = np.ones(sig.shape[0], dtype=bool)
+        w = np.ascontiguousarray((1.0 / np.maximum(sig, _SIGMA_FLOOR_MM) ** 2).T)
+    else:
+        known = np.asarray(np.all((sig > 0.0) | ~used, axis=1), dtype=bool)
+        inv_var = 1.0 / np.where(sig > 0.0, np.maximum(sig, _SIGMA_FLOOR_MM), 1.0) ** 2
+        w = np.ascontiguousarray(np.where(used, np.where(known[:, None], inv_var, 1.0), 0.0).T)
+    used_t = used.T
     nt = np.ascontiguousarray(nom.transpose(2, 1, 0))
     mt = np.ascontiguousarray(meas.transpose(2, 1, 0))
     k, n = w.shape
@@ -195,7 +203,7 @@ def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats
     if all_surface:
         wpt, ws = np.zeros_like(w), w
         any_point = False
-        n_eq = used_t.sum(axis=0, dtype=np.float64)
+        n_eq = np.full(n, float(k)) if every else used.sum(axis=1, dtype=np.float64)
     else:
         wpt = np.where(surf_t, 0.0, w)
         ws = np.where(surf_t, w, 0.0)
@@ -204,9 +212,8 @@ def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats
     s1, m1 = np.zeros((3, n)), np.zeros((3, n))
     s2, m2 = np.zeros((3, 3, n)), np.zeros((3, 3, n))
     v = np.empty((6, k, n))
-    wsn = v[3:]
-    np.multiply(ws, nnt, out=wsn)
-    e_mat = np.einsum("ikn,jkn->ijn", wsn, nnt)  # Σ w n nᵀ over surface points
+    e_mat = np.einsum("ikn,jkn->ijn", ws * nnt, nnt)  # Σ w n nᵀ over surface points
+    np.multiply(np.sqrt(ws), nnt, out=v[3:])  # √w n: √w c and √w r from it
     wp = wpt.sum(axis=0)
     if any_point:  # else every point sum is 0
         for i in range(3):
@@ -268,19 +275,21 @@ def _augmented(st: _Stats, rot: F64 | None, t: F64) -> F64:
         else:  # q = Rᵀ m - Rᵀ t (one fused contraction each)
             q = np.einsum("jin,jkn->ikn", rot, st.mt)
             q -= np.einsum("jin,jn->in", rot, t)[:, None, :]
+        # With the weight's root in the normal: √w r and √w c = q × √w n, and the rows
+        # (√w c, √w n) contracted with (√w c, √w r) give C, Dᵀ and the gradient.
+        wn = st.v[3:]
         e = q - st.nt
-        e *= st.nn
+        e *= wn
         r = e[0] + e[1]
         r += e[2]
-        nx, ny, nz = st.nn
-        c = np.empty_like(q)
+        nx, ny, nz = wn
+        c = st.v[:3]
         np.multiply(q[1], nz, out=c[0])
         c[0] -= q[2] * ny
         np.multiply(q[2], nx, out=c[1])
         c[1] -= q[0] * nz
         np.multiply(q[0], ny, out=c[2])
         c[2] -= q[1] * nx
-        np.multiply(st.ws, c, out=st.v[:3])
         np.einsum("akn,bkn->abn", st.v, c, out=a[:6, :3])
         np.einsum("akn,kn->an", st.v, r, out=a[6])
     else:
@@ -419,11 +428,11 @@ def _scales(st: _Stats, radius: F64) -> tuple[F64, F64]:
     return inv * root, root
 
 
-def _converged(step: F64, x: F64) -> Bool:
-    """``(n,)`` every parameter's step is below :data:`_STEP_ATOL` (relative)."""
+def _converged(step: F64, x: F64, atol: float = _STEP_ATOL) -> Bool:
+    """``(n,)`` every parameter's step is below ``atol`` (relative)."""
     small = np.abs(x)
     small += 1.0
-    small *= _STEP_ATOL
+    small *= atol
     out: Bool = np.all(np.abs(step) <= small, axis=0)
     return out
 
@@ -432,9 +441,13 @@ def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
     """Per unit weight, with the angles in units of ``1/radius`` (arc length at the RMS
     radius): 1 on the diagonal for a well spread cloud."""
     inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
-    d = np.concatenate([np.broadcast_to(inv, (3, radius.size)), np.ones((3, radius.size))])
-    safe = np.where(st.wsum > 0.0, st.wsum, 1.0)
-    out: F64 = h * d[:, None, :] * d[None, :, :] / safe
+    per = 1.0 / np.where(st.wsum > 0.0, st.wsum, 1.0)
+    inv_per = inv * per
+    out = np.empty_like(h)
+    np.multiply(h[:3, :3], inv * inv_per, out=out[:3, :3])
+    np.multiply(h[:3, 3:], inv_per, out=out[:3, 3:])
+    np.multiply(h[3:, :3], inv_per, out=out[3:, :3])
+    np.multiply(h[3:, 3:], per, out=out[3:, 3:])
     return out
 
 
@@ -458,16 +471,19 @@ def _identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
     s = hs.copy()
     chosen = np.zeros_like(candidates)
     for _ in range(3):
-        diag = np.stack(
-            [np.where(candidates[3 + i] & ~chosen[3 + i], s[3 + i, 3 + i], -np.inf)
-             for i in range(3)]
-        )  # fmt: skip
+        diag = np.where(candidates[3:] & ~chosen[3:], np.einsum("iin->in", s[3:, 3:]), -np.inf)
         best = np.argmax(diag, axis=0)
-        take_any = np.max(diag, axis=0) > rank_tol
-        for i in range(3):
-            take = take_any & (best == i)
-            chosen[3 + i] |= take
-            _eliminate(s, 3 + i, take, [a for a in range(6) if a != 3 + i])
+        take = np.max(diag, axis=0) > rank_tol
+        if not take.any():
+            break
+        pivot = (best + 3)[None, None, :]
+        chosen[3:] |= take & (best == np.arange(3)[:, None])
+        # One Schur-complement step on each part's pivot column (none where not taken):
+        # s_ab -= (s_aj / s_jj) s_jb, the order of :func:`_eliminate`'s operations.
+        col = np.take_along_axis(s, pivot, axis=1)[:, 0, :]  # s[:, j]
+        piv = np.take_along_axis(col, pivot[0], axis=0)[0]
+        f = np.where(take, 1.0 / np.where(take, piv, 1.0), 0.0)
+        s -= (col * f)[:, None, :] * col[None, :, :]
     order = list(_KEEP_ROTATIONS)
     for pos, j in enumerate(order):
         take = candidates[j] & (s[j, j] > rank_tol)
@@ -558,7 +574,6 @@ def lsq_surface(
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
     return _in_chunks(
         n,
-        _CHUNK,
         lambda sl: _lsq_surface(
             nom[sl],
             meas[sl],
@@ -573,43 +588,6 @@ def lsq_surface(
             max_condition,
         ),
     )
-
-
-def _in_chunks(n: int, chunk: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
-    """:func:`~correct.solvers.fit._in_chunks` with the batch size ``chunk``: ``solve``
-    over consecutive slices, each chunk's arrays copied into the full-size result while
-    they are still in the cache."""
-    if n <= chunk:
-        return solve(slice(None))
-    joined: dict[str, object] = {}
-    planes: dict[str, npt.NDArray[np.generic]] = {}
-    texts: dict[str, list[str]] = {"reason": [], "notes": []}
-    for lo in range(0, n, chunk):
-        fit = solve(slice(lo, lo + chunk))
-        hi = lo + fit.n_parts
-        for f in dataclasses.fields(PoseFit):
-            value = getattr(fit, f.name)
-            if f.name in texts:
-                texts[f.name].extend(value)
-            elif not isinstance(value, np.ndarray):
-                joined.setdefault(f.name, value)
-            elif f.name in planes or (
-                f.name not in joined and value.ndim > 1 and value.T.flags.c_contiguous
-            ):
-                if f.name not in planes:
-                    planes[f.name] = np.empty((*value.T.shape[:-1], n), dtype=value.dtype)
-                planes[f.name][..., lo:hi] = value.T
-            else:
-                if f.name not in joined:
-                    joined[f.name] = np.empty((n, *value.shape[1:]), dtype=value.dtype)
-                out = joined[f.name]
-                assert isinstance(out, np.ndarray)
-                out[lo:hi] = value
-    for name, plane in planes.items():
-        joined[name] = plane.T
-    for name, values in texts.items():
-        joined[name] = tuple(values)
-    return PoseFit(**joined)  # type: ignore[arg-type]
 
 
 def _start(nom: F64, meas: F64, sig: F64, surf: Bool, used: Bool) -> tuple[F64, F64]:
@@ -677,18 +655,29 @@ def _lsq_surface(
     if not held.any():
         # Every parameter free: the steps solved in the body frame (:func:`_body_step`),
         # the normal matrix turned to the parameters once, at the last iterate.
+        # Once the previous step was small (the next one then certifies convergence), the
+        # step is solved in the parameters instead: its factor serves the sigmas.
         rot, axes = rot_axes(x[:3])
         aug = _augmented(st, rot, x[3:]) if np.any(x) else aug
+        near = False
         for _ in range(iterations):
-            step, singular = _body_step(aug, rot, axes)
+            if near:
+                h = _to_params(aug, rot, axes)
+                low, singular = factor(h)
+                step = solve_factored(low, _gradient(aug, rot, axes))
+            else:
+                step, singular = _body_step(aug, rot, axes)
+                low = None
             if singular.any():
                 step[:, singular] = 0.0
             x = x + step
             if _converged(step, x).all():
                 break
+            near = bool(_converged(step, x, _NEAR_ATOL).all())
             rot, axes = rot_axes(x[:3])
             aug = _augmented(st, rot, x[3:])
-        h = _to_params(aug, rot, axes)
+        if low is None:
+            h = _to_params(aug, rot, axes)
     else:
         g = _gradient(aug, None, None)
         if np.any(x):
@@ -724,8 +713,8 @@ def _lsq_surface(
     # ---- uncertainty and conditioning of the solved block
     sing_final = singular
     if low is None:
-        low, sing_final = cholesky_planes(_hold(h, held))
-    cov = cholesky_inverse(low)
+        low, sing_final = factor(_hold(h, held))
+    cov = inverse(low)
     var = np.einsum("iin->in", cov)
     sigma = np.sqrt(np.maximum(var, 0.0))
     sigma[held | sing_final[None, :]] = np.nan

@@ -112,18 +112,14 @@ def congruent_inverse(h: F64, k: F64, scale: F64) -> F64:
     return scaled
 
 
-def solve_augmented(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
-    """``x`` ``(p, n)`` with ``H x = g`` and the ``(n,)`` singular flags, from ``a``
-    ``(p + 1, p, n)``: ``H``'s lower triangle in rows ``0..p-1``, ``gᵀ`` in row ``p``.
-
-    The Cholesky factor of the augmented matrix ``[[H, g], [gᵀ, ·]]`` by columns (a
-    column below the diagonal is one contraction over the earlier columns): its last row
-    is ``L⁻¹ g``, so the forward substitution comes with the factor; then the back
-    substitution. The pivot test of :func:`~correct.linalg.cholesky_planes` (a pivot at
-    or below ``rtol`` times the largest diagonal entry: singular, its pivot taken as 1).
-    ``a`` is not modified.
-    """
-    p, _, n = a.shape[0] - 1, a.shape[1], a.shape[2]
+def factor(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
+    """The Cholesky factor of ``H`` (lower triangle of ``a[:p]``, ``p = a.shape[1]``) by
+    columns, and the ``(n,)`` singular flags; rows of ``a`` past ``p`` are carried along
+    (their row of the factor: ``L⁻¹`` times them, the forward substitution). The pivot
+    test of :func:`~correct.linalg.cholesky_planes` (a pivot at or below ``rtol`` times
+    the largest diagonal entry: singular, its pivot taken as 1). ``a`` is not modified;
+    the factor's upper triangle is unset."""
+    p = a.shape[1]
     low = np.empty_like(a)
     scale = a[0, 0].copy()
     for i in range(1, p):
@@ -146,14 +142,63 @@ def solve_augmented(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
         else:
             col[...] = a[j + 1 :, j]
         col *= 1.0 / ljj
-    x = np.empty((p, n))
+    return low, singular
+
+
+def back_substitute(low: F64, y: F64) -> F64:
+    """``x`` with ``Lᵀ x = y`` for the factor of :func:`factor` (``y`` ``(p, n)``)."""
+    p = low.shape[1]
+    x = np.empty_like(y)
     for i in reversed(range(p)):
         if i + 1 < p:
-            acc = low[p, i] - np.einsum("kn,kn->n", low[i + 1 : p, i], x[i + 1 :])
+            acc = y[i] - np.einsum("kn,kn->n", low[i + 1 : p, i], x[i + 1 :])
             np.divide(acc, low[i, i], out=x[i])
         else:
-            np.divide(low[p, i], low[i, i], out=x[i])
-    return x, singular
+            np.divide(y[i], low[i, i], out=x[i])
+    return x
+
+
+def solve_augmented(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
+    """``x`` ``(p, n)`` with ``H x = g`` and the ``(n,)`` singular flags, from ``a``
+    ``(p + 1, p, n)``: ``H``'s lower triangle in rows ``0..p-1``, ``gᵀ`` in row ``p``.
+
+    The Cholesky factor of the augmented matrix ``[[H, g], [gᵀ, ·]]`` (:func:`factor`):
+    its last row is ``L⁻¹ g``, so the forward substitution comes with the factor; then
+    the back substitution. ``a`` is not modified.
+    """
+    low, singular = factor(a, rtol)
+    return back_substitute(low, low[-1]), singular
+
+
+def solve_factored(low: F64, b: F64) -> F64:
+    """``x`` with ``L Lᵀ x = b`` for the ``(p, p, n)`` factor of :func:`factor`."""
+    p = low.shape[0]
+    y = np.empty_like(b)
+    for i in range(p):
+        acc = b[i] - np.einsum("kn,kn->n", low[i, :i], y[:i]) if i else b[i]
+        np.divide(acc, low[i, i], out=y[i])
+    return back_substitute(low, y)
+
+
+def inverse(low: F64) -> F64:
+    """``(L Lᵀ)⁻¹`` ``(p, p, n)`` from the factor of :func:`factor`: ``L⁻¹`` by rows
+    (one contraction per row), then each row of ``L⁻ᵀ L⁻¹``'s lower triangle as one
+    contraction."""
+    p = low.shape[0]
+    inv_l = np.zeros_like(low)  # L⁻¹, lower triangular
+    for i in range(p):
+        r = 1.0 / low[i, i]
+        inv_l[i, i] = r
+        if i:
+            # (L⁻¹)_ij = -(Σ_{j<=k<i} L_ik (L⁻¹)_kj) / L_ii, j < i
+            acc = np.einsum("kn,kjn->jn", low[i, :i], inv_l[:i, :i])
+            np.multiply(acc, -r, out=inv_l[i, :i])
+    out = np.empty_like(low)
+    for i in range(p):
+        # (L⁻ᵀ L⁻¹)_ij = Σ_{k>=i} (L⁻¹)_ki (L⁻¹)_kj, j <= i
+        np.einsum("kn,kjn->jn", inv_l[i:, i], inv_l[i:, : i + 1], out=out[i, : i + 1])
+        out[: i + 1, i] = out[i, : i + 1]
+    return out
 
 
 def congruent_fast(h: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
