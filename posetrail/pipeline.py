@@ -7,7 +7,7 @@ import json
 import logging
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
@@ -115,6 +115,7 @@ def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
 
 
 _T = TypeVar("_T")
+_S = TypeVar("_S")
 
 # A log at least this big is read by a child process when the run has a spare core
 # (``ingest.child``): from about two segments of a 250 Hz cell on, reading segment k + 1
@@ -177,6 +178,26 @@ class _Lane:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=cancel)
             sys.setswitchinterval(self._switch)
+
+
+def _one_in_flight(
+    segments: Iterable[_S], step: Callable[[int, _S], object], *, background: bool
+) -> None:
+    """``step(k, segment)`` for each segment in order. With ``background``, on a second
+    thread (``_Lane``) while the next segment is read, one segment in flight so that
+    memory stays bounded; the steps run one at a time, in order, as inline."""
+    done: Future[object] | None = None
+    lane = _Lane(background=background)
+    try:
+        for k, segment in enumerate(segments):
+            if done is not None:
+                done.result()
+            done = lane.submit(step, k, segment)
+            del segment
+        if done is not None:
+            done.result()
+    finally:
+        lane.close(cancel=True)
 
 
 def process_log(
@@ -268,11 +289,19 @@ def process_log(
             seq0[0] += result.parts.num_rows
             return path
 
-        def write_segment(k: int, path: Future[pa.Table]) -> None:
-            tx.add_table("path", path.result(), parts=kept["parts"][k], piece=k)
+        def write_segment(k: int, path: pa.Table) -> None:
+            tx.add_table("path", path, parts=kept["parts"][k], piece=k)
 
-        written: Future[None] | None = None
-        lane = _Lane(background=workers > 1)
+        def prepared() -> Iterator[dict[Role, pa.Table]]:
+            for segment in reader.segments():
+                tables = dict(segment)
+                for role, seen in state.items():  # programs and calibrations stay in force
+                    seen.append(segment[role])
+                    tables[role] = pa.concat_tables(seen)
+                del segment
+                yield tables
+                del tables  # before the next segment is read
+
         # With a spare core the recording is written by a child process that imports
         # rerun now, while this one reads, and encodes the recording while this one
         # writes the last Parquet files.
@@ -287,22 +316,11 @@ def process_log(
                 }
             )
         try:
-            try:
-                for k, segment in enumerate(reader.segments()):
-                    tables = dict(segment)
-                    for role, seen in state.items():  # programs and calibrations stay
-                        seen.append(segment[role])
-                        tables[role] = pa.concat_tables(seen)
-                    del segment
-                    if written is not None:  # one segment in flight: memory stays bounded
-                        written.result()
-                    corrected: Future[pa.Table] = lane.submit(correct_segment, tables)
-                    written = lane.submit(write_segment, k, corrected)
-                    del tables
-                if written is not None:
-                    written.result()
-            finally:
-                lane.close(cancel=True)
+            _one_in_flight(
+                prepared(),
+                lambda k, tables: write_segment(k, correct_segment(tables)),
+                background=workers > 1,
+            )
             report = reader.report
             assert report is not None
             combined = CorrectResult(
@@ -395,18 +413,7 @@ def ingest_only(
             for role in Role:
                 tx.add_table(f"canonical_{role.value}", segment[role], piece=k)
 
-        written: Future[None] | None = None
-        lane = _Lane(background=workers > 1)
-        try:
-            for k, segment in enumerate(reader.segments()):
-                if written is not None:  # one segment in flight: memory stays bounded
-                    written.result()
-                written = lane.submit(write_segment, k, segment)
-                del segment
-            if written is not None:
-                written.result()
-        finally:
-            lane.close(cancel=True)
+        _one_in_flight(reader.segments(), write_segment, background=workers > 1)
         report = reader.report
         assert report is not None
         files, topics = report_tables([report], __version__)
