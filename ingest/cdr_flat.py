@@ -1,4 +1,5 @@
-"""Columnar CDR for posetrail's own flat messages: ``PartEvent`` and ``FeatureMeasurement``.
+"""Columnar CDR for flat messages: posetrail's own ``PartEvent`` and ``FeatureMeasurement``,
+and any message without sequences (a cell's probe result, ``std_msgs/String``).
 
 Both are a stamp followed by a fixed sequence of strings and float64s, so every field of
 every message in a piece is located by one cursor per message that advances field by
@@ -9,6 +10,13 @@ neither start nor end, an empty part id, a non-finite value) is marked irregular
 goes through the per-message decoder, which gives its row or its reason. A schema whose
 definition differs from posetrail's own (a cell's message of the same name) is never
 read here.
+
+:func:`flat_leaves` lays out any ROS 2 message whose fields are primitives, strings and
+fixed arrays of those (nested messages included) as its wire-order leaves, and
+:func:`read_flat` walks all messages of a piece along them with the same per-message
+cursors, keeping the leaves asked for: the mapped channels' columnar path
+(:mod:`ingest.mapped`), which sends whatever this reader does not vouch for to the
+per-message decoder.
 """
 
 from __future__ import annotations
@@ -16,8 +24,10 @@ from __future__ import annotations
 import re
 from collections import Counter
 from collections.abc import Callable
+from typing import Final, NamedTuple
 
 import numpy as np
+import numpy.typing as npt
 import pyarrow as pa
 
 from . import wellknown as wk
@@ -39,6 +49,7 @@ from .columnar import (
     strings,
     u32,
 )
+from .msgpath import Kind, Node, Step
 from .schema import SCHEMAS, Role
 
 _STR, _F64 = "s", "d"
@@ -165,3 +176,128 @@ def flat_decoder(
     except UnicodeDecodeError:
         return None
     return fast if _normal(text) == _OWN[schema_name] else None
+
+
+# --------------------------------------------------------------------------- any flat message
+# ROS 2 primitive → (numpy dtype, CDR size = alignment)
+PRIMITIVES: Final = {
+    "bool": ("u1", 1),
+    "byte": ("u1", 1),
+    "char": ("u1", 1),
+    "int8": ("i1", 1),
+    "uint8": ("u1", 1),
+    "int16": ("<i2", 2),
+    "uint16": ("<u2", 2),
+    "int32": ("<i4", 4),
+    "uint32": ("<u4", 4),
+    "int64": ("<i8", 8),
+    "uint64": ("<u8", 8),
+    "float32": ("<f4", 4),
+    "float64": ("<f8", 8),
+}
+STRING: Final = "string"
+MAX_LEAVES: Final = 4096  # a flat message wider than this is read message by message
+
+
+class Leaf(NamedTuple):
+    """One wire field of a flat message: its path from the root and its type."""
+
+    steps: tuple[Step, ...]
+    type_name: str  # a key of PRIMITIVES, or STRING
+
+
+def flat_leaves(tree: Node) -> tuple[Leaf, ...] | None:
+    """The wire-order leaves of a ROS 2 message with no sequence, or None when any field
+    is a sequence, a ``wstring``, an empty or unexpanded message (recursive, undefined)."""
+    out: list[Leaf] = []
+
+    def walk(node: Node, steps: tuple[Step, ...]) -> bool:
+        if len(out) > MAX_LEAVES:
+            return False
+        if node.kind is Kind.STRING:
+            if node.type_name.split("<=")[0] != STRING:
+                return False
+            out.append(Leaf(steps, STRING))
+            return True
+        if node.kind is Kind.SCALAR:
+            if node.type_name not in PRIMITIVES:
+                return False
+            out.append(Leaf(steps, node.type_name))
+            return True
+        if node.kind is Kind.ARRAY:
+            if node.length is None or node.element is None:
+                return False
+            element = node.element
+            return all(walk(element, (*steps, i)) for i in range(node.length))
+        if node.note or not node.children:
+            return False
+        return all(walk(c, (*steps, c.name)) for c in node.children)
+
+    return tuple(out) if walk(tree, ()) else None
+
+
+class FlatRead(NamedTuple):
+    """The leaves asked for of every message of a piece, as :func:`read_flat` found them."""
+
+    ok: Mask  # messages read in full; the others are zero here
+    values: dict[int, npt.NDArray[np.generic]]  # leaf index → its value per message
+    texts: dict[int, tuple[I64, I64]]  # leaf index → (start, length) of its text
+
+
+def read_flat(piece: Piece, leaves: tuple[Leaf, ...], wanted: frozenset[int]) -> FlatRead:
+    """Walk every message of ``piece`` along ``leaves`` at once (little-endian CDR, as
+    mcap_ros2 reads it: an empty string may be length 0 or 1, trailing bytes are
+    ignored). The per-message decoder decodes every string, wanted or not, and loses a
+    message with one that is not UTF-8: a message with a non-ASCII string is not vouched
+    for here, so that it gets its row or its reason there. Raises Irregular for a buffer
+    too short to gather from."""
+    buf, starts, lengths, _ = piece
+    if buf.size < 16:
+        raise Irregular("buffer too short to gather from")
+    ok = cdr_le(buf, starts, lengths)
+    s = np.where(ok, starts, 0)
+    end = s + np.where(ok, lengths, 0)
+    o = s + 4  # after the encapsulation header
+    values: dict[int, npt.NDArray[np.generic]] = {}
+    texts: dict[int, tuple[I64, I64]] = {}
+    spans: list[tuple[I64, I64]] = []
+    for i, leaf in enumerate(leaves):
+        if leaf.type_name == STRING:
+            o = s + align(o - s, 4)
+            ok &= o + 4 <= end
+            n = np.where(ok, u32(buf, np.where(ok, o, 0)), 0)
+            ok &= o + 4 + n <= end
+            spans.append((o + 4, np.maximum(n - 1, 0)))  # the NUL is not part of the text
+            if i in wanted:
+                texts[i] = spans[-1]
+            o = np.where(ok, o + 4 + n, o)
+            continue
+        dtype, size = PRIMITIVES[leaf.type_name]
+        if size > 1:
+            o = s + align(o - s, size)
+        ok &= o + size <= end
+        if i in wanted:
+            values[i] = gather(buf, np.where(ok, o, 0), size).view(dtype).ravel()
+        o = o + size
+    if spans:
+        ok &= _ascii(buf, spans, ok)
+    texts = {i: (at, np.where(ok, n, 0)) for i, (at, n) in texts.items()}
+    return FlatRead(ok, values, texts)
+
+
+def _ascii(buf: U8, spans: list[tuple[I64, I64]], ok: Mask) -> Mask:
+    """Messages whose strings (``(start, length)`` per message, for each string field)
+    are all ASCII; only the messages still ``ok`` are looked at."""
+    at = np.concatenate([a[ok] for a, _ in spans])
+    n = np.concatenate([m[ok] for _, m in spans])
+    msg = np.tile(np.flatnonzero(ok), len(spans))
+    total = int(n.sum())
+    out = np.ones(ok.size, bool)
+    if total == 0:
+        return out
+    first = np.cumsum(n) - n
+    idx = np.arange(total, dtype=np.int64) + np.repeat(at - first, n)
+    high = buf[idx] >= 0x80
+    if high.any():
+        out[np.repeat(msg, n)[high]] = False
+    return out
