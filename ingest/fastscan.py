@@ -162,10 +162,18 @@ def gather_rows(buf: U8, starts: I64, width: int) -> U8:
                 buf[int(starts[0]) :], shape=(n, width), strides=(stride, 1), writeable=False
             )
             return np.ascontiguousarray(view)
-    if width <= buf.size:
-        # Fancy indexing of a sliding-window view copies whole rows (out-of-range starts
-        # raise IndexError): 10-40× an (n, width) element index.
-        rows: U8 = np.lib.stride_tricks.sliding_window_view(buf, width)[starts]
+    if 0 < width <= buf.size:
+        # Every window of ``width`` bytes as one opaque item (a void dtype at a stride of
+        # one byte): fancy indexing then copies each row with one memcpy (out-of-range
+        # starts raise IndexError). 2-3× indexing a sliding-window view, which copies
+        # byte by byte, and 10-40× an (n, width) element index.
+        windows = np.ndarray(
+            shape=(buf.size - width + 1,),
+            dtype=np.dtype((np.void, width)),
+            buffer=buf,
+            strides=(1,),
+        )
+        rows: U8 = windows[starts].view(_U8).reshape(n, width)
         return rows
     gathered: U8 = buf[starts[:, None] + np.arange(width)]
     return gathered
