@@ -68,7 +68,9 @@ def strings(buf: U8, starts: I64, lengths: I64) -> pa.Array:
     offsets = np.zeros(n + 1, dtype=np.int32)
     np.cumsum(lengths, out=offsets[1:])
     total = int(offsets[-1])
-    if total:
+    if total and bool(np.all(lengths == lengths[0])):  # one length (one frame id, often)
+        data = gather_rows(buf, starts, int(lengths[0])).reshape(-1)
+    elif total:
         idx = np.arange(total, dtype=np.int64) + np.repeat(starts - offsets[:-1], lengths)
         data = buf[idx]
     else:
