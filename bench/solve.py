@@ -227,45 +227,39 @@ benchmark, whose samples fall on random segments.
 Timings vary by ±30 % between runs on this shared 2-core machine.
 
 The mixed point / surface solver (`correct.solvers.surface.lsq_surface`; "s" surface
-points, "p" point features): per 8,192-part chunk the statistics of the features (the
-point moments only where the chunk has point features), the normal equations at the
-identity (R = I, no products; they also decide the solved parameters), three
-Gauss-Newton steps and a fourth that certifies the third, each one evaluation of the
-6×6 normal equations in the body frame (closed-form moments for point features, one
-fused sum per entry for surface points), and an unrolled batched Cholesky by columns;
-then the condition number (power iteration on the centred, scaled block and its
-inverse). When nothing is held (3-2-1, mixed) the steps are solved in the body frame
-and mapped to the angles in closed form (the same iterates: J_θ = J_body M, M
-invertible), so the normal matrix is turned to the parameters (six 3×3 plane
-products) once, for the sigmas, instead of per step; the lever arms q = Rᵀm − Rᵀt and
-the fitted points are one fused einsum each instead of stacked broadcast products.
-Results move at rounding level only (against d404048/f120e7a on 100k parts of every
-pattern, masks, locks, dofs, unknown sigmas, robust_surface: offsets ≤ 4e-13 mm /
-7e-14°, sigmas ≤ 1e-14 relative, identical dofs, statuses and reasons; the
-exceptions are parts that were already ill-posed — an exactly determined, badly
-conditioned masked part that never converges in 30 iterations, whose numbers are
-arbitrary either way, and condition estimates of a few masked parts, up to 40 %
-apart, where the four-step power iteration is far from converged (with 60 steps old and
-new agree: 1,466 and 74 where the four-step figures were 1,466 / 915 and 69 / 50)).
-Old against new, interleaved in one process, CPU time, best of 5–7
-(lsq6 ~710–760k parts/s there): 3-2-1 +2 to +13 % (e.g. 170,892 → 173,653 and
-171,788 → 187,082), mixed +2–6 %, robust +5 %; 2+1+1 and 1d (parameters held, the
-unchanged parameter-space path) within the ±10 % noise. 3-2-1 stays near a fifth of
-lsq6, the 300k target missed. What was tried and measured: chunks of 1,024–16,384
-parts (2,048–8,192 equal within noise, 1,024 −20 %, 16,384 −30 %: per-call overhead
-against cache); stopping one evaluation earlier and taking the sigmas from the
-previous iterate's normal matrix (+7 %) moves mixed-part offsets by 5e-9 mm and
-sigmas by 4e-7 — over the rounding budget, not kept; einsum 3×3 products and
-congruences (4× faster alone) were no faster inside the solver. Steps per iteration
-on 3-2-1 from the identity: 2.1 mm, 0.16 mm, 1e-4 mm, 3e-13 mm — the third step is
-still large in translation (angle error times lever arm), so two steps and a check do
-not suffice. Identifiability (the identity's normal equations, which are also the
-first step, plus scaling and the Schur elimination) is about 7 % of the time; it
-cannot be cached per nominal layout because a surface point's rows use the measured
-contact (the nominal is any point of the face). The remaining time is spread over the
-four normal-equation evaluations (~25 %), the condition estimate (~20 %: (6, 6, n)
-planes of 2.4 MB per chunk, past the 2 MB L2), residuals, statistics and the Cholesky
-factors, none dominant."""
+points, "p" point features): per 8,192-part chunk the statistics of the features, the
+normal equations at the identity (which also decide the solved parameters: one gathered
+Schur step per translation round), three Gauss-Newton steps and a fourth that certifies
+the third, then the sigmas and the condition number (power iteration on the centred,
+scaled block and its inverse). Each evaluation is one contraction: the rows √w c, √w n
+of the surface points (√w folded into the normals) against √w c, √w r give C, Dᵀ and the
+gradient of the body-frame system at once, written into an augmented (7, 6, n) array
+whose Cholesky factor by columns carries the forward substitution. The step that
+follows a small one is solved in the parameters, so its factor (no second Cholesky)
+serves the sigmas; the inverse and the congruences are per-block contractions.
+Results move at rounding level only: against 25ef4ad on 100k parts of every pattern,
+locks, dofs, unknown sigmas and mixed parts: identical statuses, reasons and dofs,
+offsets ≤ 2e-13 mm / rad, sigmas and condition numbers ≤ 3e-15 relative — below what
+the old code itself moves by when the measured points are perturbed by one ulp. The
+exceptions sit at that same one-ulp sensitivity: slowly converging, ill-conditioned
+masked parts (offsets 6e-9 mm, sigmas 8e-10; the old code under the one-ulp
+perturbation: 2e-8, 2e-9), four-step condition estimates of ~300 of 50k masked parts
+(tens of per cent either way: a tie between equal diagonal entries picks the start
+vector) and, in robust_surface on 10k parts with an injected outlier, the verdicts of
+4 parts (3 other parts under the one-ulp perturbation): leave-one-out fits whose step
+count depends on what else is in their chunk. Chunks stay
+at 8,192: the Gauss-Newton loop stops when every part of a chunk has converged, so a
+smaller chunk changes how many steps a slowly converging part takes (1e-9 mm), and
+4,096 measured only ~5 % faster. Before this rework (25ef4ad) 3-2-1 ran at ~171,000
+parts/s (lsq6 ~840,000 in the same run); CPU-time A/B in one process on the loaded
+machine: ~168–195k → ~218–249k (+25–30 %), lsq6 680–810k there. Where the time goes
+now (line profile of 3-2-1): the four evaluations ~25 %, the Cholesky solves ~9 %,
+identification and its scaling ~12 %, statistics and normals ~9 %, the two power
+iterations ~8 %, assembly of residuals and quaternions ~8 %, the inverse,
+congruences and the turn to the parameters ~12 %, the six sines/cosines per iterate
+~5 %. Every numpy pass is over (k, n) or (6, 6, n) planes of an 8,192-part chunk
+(2.4 MB per 6×6 plane set, past the 2 MB L2), so the passes are bound by L3 bandwidth
+and none dominates; the 300k target needs roughly another 20 % off everything."""
     print(body)
     if not args.no_write:
         record_part("speed", body)
