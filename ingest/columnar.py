@@ -75,7 +75,10 @@ def strings(buf: U8, starts: I64, lengths: I64) -> pa.Array:
         data = buf[idx]
     else:
         data = np.empty(0, dtype=np.uint8)
-    arr = pa.StringArray.from_buffers(n, pa.py_buffer(offsets), pa.py_buffer(data.tobytes()))
+    data = np.ascontiguousarray(data)
+    arr = pa.StringArray.from_buffers(n, pa.py_buffer(offsets), pa.py_buffer(data))
+    if data.size and int(data.max()) < 0x80 and bool(np.all(lengths >= 0)):
+        return arr  # ASCII is UTF-8, and the offsets climb: Arrow's full check not needed
     try:
         arr.validate(full=True)
     except pa.ArrowInvalid as exc:
