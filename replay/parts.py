@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
+import pyarrow as pa
 import rerun as rr
 
 from replay.entities import (
@@ -330,12 +331,27 @@ class _Paths:
         return _Paths(out)
 
 
+_STRIP_TYPE = rr.components.LineStrip3DBatch._ARROW_DATATYPE
+
+
+def strip_array(xyz: F64, lengths: I64) -> pa.Array:
+    """Line strips (consecutive rows of ``xyz``, ``lengths`` each) as rerun's LineStrip3D
+    Arrow array, built from two buffers: rerun converts a list of per-strip arrays one
+    strip at a time (0.13 s for the 4,500 strips of an 8-hour shift)."""
+    offsets = np.zeros(lengths.size + 1, dtype=np.int32)
+    np.cumsum(lengths, out=offsets[1:])
+    flat = np.ascontiguousarray(xyz, dtype=np.float32).reshape(-1)
+    points = pa.FixedSizeListArray.from_arrays(
+        pa.array(flat, pa.float32()), type=_STRIP_TYPE.value_type
+    )
+    return pa.ListArray.from_arrays(pa.array(offsets), points, type=_STRIP_TYPE)
+
+
 def _strips(ragged: _Ragged, xyz: F64, colour: tuple[int, int, int]) -> Columns:
     def make(sel: I64) -> Iterable[Any]:
         rows, lengths = ragged.take(sel)
-        strips = np.split(xyz[rows], np.cumsum(lengths)[:-1])
         return [
-            *rr.LineStrips3D.columns(strips=strips),
+            *rr.LineStrips3D.columns(strips=strip_array(xyz[rows], lengths)),
             *rr.LineStrips3D.columns(
                 colors=_splat(colour, sel.size), radii=np.full(sel.size, _LINE_UI)
             ),
