@@ -258,6 +258,7 @@ def read_flat(piece: Piece, leaves: tuple[Leaf, ...], wanted: frozenset[int]) ->
     s = np.where(ok, starts, 0)
     end = s + np.where(ok, lengths, 0)
     o = s + 4  # after the encapsulation header
+    ramp = np.arange(8, dtype=np.int64)
     values: dict[int, npt.NDArray[np.generic]] = {}
     texts: dict[int, tuple[I64, I64]] = {}
     spans: list[tuple[I64, I64]] = []
@@ -265,7 +266,7 @@ def read_flat(piece: Piece, leaves: tuple[Leaf, ...], wanted: frozenset[int]) ->
         if leaf.type_name == STRING:
             o = s + align(o - s, 4)
             ok &= o + 4 <= end
-            n = np.where(ok, u32(buf, np.where(ok, o, 0)), 0)
+            n = np.where(ok, _at(buf, np.where(ok, o, 0), ramp[:4], "<u4"), 0).astype(np.int64)
             ok &= o + 4 + n <= end
             spans.append((o + 4, np.maximum(n - 1, 0)))  # the NUL is not part of the text
             if i in wanted:
@@ -277,12 +278,34 @@ def read_flat(piece: Piece, leaves: tuple[Leaf, ...], wanted: frozenset[int]) ->
             o = s + align(o - s, size)
         ok &= o + size <= end
         if i in wanted:
-            values[i] = gather(buf, np.where(ok, o, 0), size).view(dtype).ravel()
+            values[i] = _at(buf, np.where(ok, o, 0), ramp[:size], dtype)
         o = o + size
     if spans:
         ok &= _ascii(buf, spans, ok)
     texts = {i: (at, np.where(ok, n, 0)) for i, (at, n) in texts.items()}
     return FlatRead(ok, values, texts)
+
+
+def _at(buf: U8, at: I64, ramp: I64, dtype: str) -> npt.NDArray[np.generic]:
+    """The ``dtype`` value at each offset (a few messages a piece: one fancy index)."""
+    out: npt.NDArray[np.generic] = buf[at[:, None] + ramp].view(dtype).ravel()
+    return out
+
+
+def ascii_strings(buf: U8, at: I64, n: I64, null: Mask | None = None) -> pa.Array:
+    """The strings ``buf[at : at + n]``, known to be ASCII (:func:`read_flat` checked),
+    as one Arrow array without a UTF-8 validation pass; ``null`` marks nulls."""
+    offsets = np.zeros(at.size + 1, dtype=np.int32)
+    np.cumsum(n, out=offsets[1:])
+    total = int(offsets[-1])
+    idx = np.arange(total, dtype=np.int64) + np.repeat(at - offsets[:-1], n)
+    validity, nulls = None, 0
+    if null is not None and null.any():
+        validity = pa.py_buffer(np.packbits(~null, bitorder="little").tobytes())
+        nulls = int(np.count_nonzero(null))
+    return pa.StringArray.from_buffers(
+        at.size, pa.py_buffer(offsets), pa.py_buffer(buf[idx].tobytes()), validity, nulls
+    )
 
 
 def _ascii(buf: U8, spans: list[tuple[I64, I64]], ok: Mask) -> Mask:

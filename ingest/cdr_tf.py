@@ -33,7 +33,7 @@ from .arrowbuild import empty_table, numbers, strings_of
 from .fastscan import gather_rows
 from .schema import SCHEMAS, Role
 
-__all__ = ["decode_tf_columnar"]
+__all__ = ["LinkBlock", "decode_tf_columnar", "decode_tf_links"]
 
 U8 = npt.NDArray[np.uint8]
 U64 = npt.NDArray[np.uint64]
@@ -288,3 +288,63 @@ def decode_tf_columnar(
         cols[name] = numbers(rows.v[k], pa.float64())
     cols["topic"] = strings_of([topic]).take(numbers(np.zeros(n, np.int32), pa.int32()))
     return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema), lost, rest
+
+
+class LinkBlock(NamedTuple):
+    """One link's samples from one piece: the messages of one layout, one transform slot."""
+
+    parent: str
+    child: str
+    log_time: I64  # (m,) in message order
+    v: F64  # (7, m): x y z (mm), qw qx qy qz (normalised), each row contiguous
+
+
+def decode_tf_links(
+    pieces: list[Piece] | tuple[Piece, ...],
+) -> tuple[list[LinkBlock], Counter[str], list[Piece]]:
+    """:func:`decode_tf_columnar` for a TF tree alone (``ingest.tf.TfTree.from_parts``):
+    each link's samples as they sit in the messages of a layout, with no TRANSFORMS
+    table and no regrouping by link afterwards. The same messages are decoded, lost
+    (with the same reasons) or left to the per-message decoder."""
+    blocks: list[LinkBlock] = []
+    rest: list[Piece] = []
+    lost: Counter[str] = Counter()
+    for piece in pieces:
+        found, left = _layouts(piece)
+        log_times = piece[3]
+        for f in found:
+            f64 = f.rows.view("<f8")
+            slots = []
+            bad = np.zeros(f.hit.size, bool)
+            non_finite = np.zeros(f.hit.size, bool)
+            for v_at in f.layout.values_at:
+                b = (v_at - _HEAD) // 8  # CDR alignment: in place
+                v = np.empty((7, f.hit.size))
+                for k in range(3):
+                    np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
+                qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
+                norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+                for k, col in enumerate((qw, qx, qy, qz)):
+                    np.divide(col, norm, out=v[3 + k])
+                finite = np.asarray(np.isfinite(v[:3]).all(axis=0), bool)
+                fail = ~(finite & (np.abs(norm - 1.0) <= _UNIT_TOL))
+                if fail.any():  # the message's first failing transform gives its reason
+                    first = fail & ~bad
+                    non_finite[first] = ~finite[first]
+                    bad |= fail
+                slots.append(v)
+            t = log_times[f.hit]
+            if bad.any():
+                lost["non-finite coordinates"] += int(np.count_nonzero(bad & non_finite))
+                lost["orientation is not a unit quaternion"] += int(
+                    np.count_nonzero(bad & ~non_finite)
+                )
+                t, slots = t[~bad], [v[:, ~bad] for v in slots]
+            if t.size:
+                blocks.extend(
+                    LinkBlock(p, c, t, v) for (p, c), v in zip(f.layout.links, slots, strict=True)
+                )
+        if left.size:
+            buf, starts, lengths, _ = piece
+            rest.append((buf, starts[left], lengths[left], log_times[left]))
+    return blocks, lost, rest

@@ -27,12 +27,19 @@ from typing import Any, Final
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
-import pyarrow.compute as pc
 from mcap.reader import make_reader
 
 from . import wellknown as wk
-from .cdr_flat import PRIMITIVES, STRING, FlatRead, Leaf, flat_leaves, read_flat
-from .columnar import Irregular, arrow, repeat_str, strings
+from .cdr_flat import (
+    PRIMITIVES,
+    STRING,
+    FlatRead,
+    Leaf,
+    ascii_strings,
+    flat_leaves,
+    read_flat,
+)
+from .columnar import Irregular, arrow, repeat_str
 from .decode import Piece, parser_for
 from .errors import MappingError, MessageFieldError, MessagePathError, SchemaTreeError
 from .mapping import ChannelMap, LogMapping
@@ -188,10 +195,10 @@ class _Flat:
     def nonempty(self, key: str) -> None:
         self.ok &= self.got.texts[self.plan.text[key]][1] > 0
 
-    def text(self, key: str, idx: npt.NDArray[np.int64]) -> pa.Array:
-        """The strings of ``key`` of messages ``idx``; Irregular on bad UTF-8."""
+    def text(self, key: str, idx: npt.NDArray[np.int64], empty_is_null: bool = False) -> pa.Array:
+        """The strings of ``key`` of messages ``idx`` (ASCII: read_flat vouched for them)."""
         at, n = self.got.texts[self.plan.text[key]]
-        return strings(self.buf, at[idx], n[idx])
+        return ascii_strings(self.buf, at[idx], n[idx], (n[idx] == 0) if empty_is_null else None)
 
 
 @dataclass
@@ -348,10 +355,7 @@ class MappedDecoder:
         texts: dict[str, list[Any]] = {}
         if flat is not None:
             every = np.arange(flat.ok.size)
-            try:
-                texts = {k: flat.text(k, every).to_pylist() for k in flat.plan.text}
-            except Irregular:
-                flat = None
+            texts = {k: flat.text(k, every).to_pylist() for k in flat.plan.text}
         rows: list[dict[str, Any]] = []
         log_times = piece[3]
         for i in range(log_times.size):
@@ -388,15 +392,14 @@ class MappedDecoder:
         fast: pa.Table | None = None
         done = np.empty(0, np.int64)
         if flat is not None:
-            try:
-                fast, done = (
-                    self._feature_columns(flat, piece)
-                    if self.entry.role is Role.FEATURE
-                    else self._pose_columns(flat, piece)
-                )
-            except Irregular:
-                fast, done = None, np.empty(0, np.int64)
-        rest = np.setdiff1d(np.arange(piece[1].size), done, assume_unique=True)
+            fast, done = (
+                self._feature_columns(flat, piece)
+                if self.entry.role is Role.FEATURE
+                else self._pose_columns(flat, piece)
+            )
+            rest = np.flatnonzero(~flat.ok)
+        else:
+            rest = np.arange(piece[1].size)
         rows, at = self._one_by_one(piece, rest, parse, lost) if rest.size else ([], [])
         if not rows:
             return schema.empty_table() if fast is None else fast
@@ -418,8 +421,7 @@ class MappedDecoder:
         idx = np.flatnonzero(f.ok)
         n = idx.size
         if f.has("part_id"):  # an empty part id is no part id
-            part = f.text("part_id", idx)
-            part = pc.if_else(pc.equal(pc.utf8_length(part), 0), None, part)
+            part = f.text("part_id", idx, empty_is_null=True)
         else:
             part = pa.nulls(n, pa.string())
         if sigma is not None:

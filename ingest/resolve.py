@@ -15,14 +15,17 @@ A mapped message alone does not say everything a canonical row needs. Once per s
 
 The TF tree of a segment is built from the static links seen so far, the last sample of
 every dynamic link before the segment (``TfTree.tail``, so interpolation crosses the
-cut) and the rows already read past the cut. Everything per row is an Arrow or numpy
-operation; Python loops run per fixture and per distinct reason only.
+cut) and the rows already read past the cut. With ``[frames]`` the raw TF rows are not
+kept, so a log's CDR ``/tf`` channels come here undecoded (:meth:`Resolver.take_tf`):
+their links' samples go straight into the tree (``ingest.cdr_tf.decode_tf_links``,
+``TfTree.from_parts``) without a TRANSFORMS table in between. Everything per row is an
+Arrow or numpy operation; Python loops run per fixture and per distinct reason only.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -32,10 +35,15 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from . import wellknown as wk
+from .cdr_tf import decode_tf_links
 from .errors import TfError
 from .mapping import Frames, LogMapping
 from .schema import SCHEMAS, Role
-from .tf import TfTree
+from .tf import STATIC_TOPIC_SUFFIX, LinkRows, TfTree
+
+Piece = tuple[
+    npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
+]
 
 __all__ = ["Resolver"]
 
@@ -117,6 +125,8 @@ class Resolver:
     mapping: LogMapping
     problems: list[str] = field(default_factory=list)
     _tail: pa.Table | None = None  # TfTree.tail of the segments so far
+    _tail_parts: list[LinkRows] = field(default_factory=list)  # ... with [frames]
+    _parts: list[LinkRows] = field(default_factory=list)  # TF samples since, by take_tf
     _part_index: dict[str, int] = field(default_factory=dict)
     _part_programs: list[str] = field(default_factory=list)
     _said: set[str] = field(default_factory=set)
@@ -190,9 +200,30 @@ class Resolver:
         )
 
     # ------------------------------------------------------------------ the TF tree
+    @property
+    def tf_sink(self) -> Callable[[list[Piece], str], tuple[Counter[str], list[Piece]]] | None:
+        """:meth:`take_tf` when this log's TF rows feed the tree alone (``[frames]``)."""
+        return self.take_tf if self.mapping.frames is not None else None
+
+    def take_tf(self, pieces: list[Piece], topic: str) -> tuple[Counter[str], list[Piece]]:
+        """A CDR TF channel's messages, for the tree alone (``[frames]`` set): the reasons
+        of those lost, and the pieces of those left to the per-message decoder (whose
+        rows come back as TRANSFORMS rows)."""
+        blocks, lost, rest = decode_tf_links(pieces)
+        static = topic.endswith(STATIC_TOPIC_SUFFIX)
+        self._parts.extend(LinkRows(b.parent, b.child, b.log_time, b.v, static) for b in blocks)
+        return lost, rest
+
     def _tree(self, tf: pa.Table, ahead: pa.Table | None, cut: int | None) -> TfTree:
         """This segment's tree: what earlier segments left (static links, the last sample
         of each dynamic link), its own rows and those already read past the cut."""
+        if self.mapping.frames is not None:
+            tables = [x for x in (tf, ahead) if x is not None and x.num_rows]
+            rows = pa.concat_tables(tables) if tables else None
+            tree = TfTree.from_parts([*self._tail_parts, *self._parts], rows)
+            self._tail_parts = tree.tail_parts(cut)
+            self._parts = [] if cut is None else _samples_from(self._parts, cut)
+            return tree
         pieces = [x for x in (self._tail, tf, ahead) if x is not None and x.num_rows]
         rows = pa.concat_tables(pieces) if pieces else SCHEMAS[Role.TRANSFORM].empty_table()
         tree = TfTree.from_table(rows)
@@ -404,6 +435,18 @@ class Resolver:
             else:
                 why = f"feature {fid[j]!r} is not defined for program {prog[j]!r}"
             lost[(topic[j], why)] += 1
+
+
+def _samples_from(parts: list[LinkRows], cut: int) -> list[LinkRows]:
+    """The samples at or after ``cut``: the next segment's (read ahead of its start)."""
+    out = []
+    for p in parts:
+        keep = p.log_time >= cut
+        if keep.all():
+            out.append(p)
+        elif keep.any():
+            out.append(p._replace(log_time=p.log_time[keep], v=p.v[:, keep]))
+    return out
 
 
 def _window_parts(events: pa.Table, t: I64) -> pa.Array:

@@ -34,6 +34,7 @@ per link and per chunk only.
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import NamedTuple
@@ -56,6 +57,7 @@ __all__ = [
     "Chain",
     "Link",
     "LinkKind",
+    "LinkRows",
     "Pose",
     "PoseColumns",
     "Poses",
@@ -106,6 +108,17 @@ class Link:
         if self.kind is LinkKind.STATIC or span <= 0:
             return None
         return (self.samples - 1) * 1e9 / span
+
+
+class LinkRows(NamedTuple):
+    """Samples of one link that come without a TRANSFORMS table
+    (``ingest.cdr_tf.decode_tf_links``, :meth:`TfTree.tail_parts`)."""
+
+    parent: str
+    child: str
+    log_time: I64  # (m,)
+    v: F64  # (7, m): x, y, z (mm), qw, qx, qy, qz
+    on_static: bool  # published on a ``tf_static`` topic
 
 
 class Tree(NamedTuple):
@@ -209,24 +222,44 @@ class TfTree:
         Batch by batch, without combining chunks: each batch's frame names are coded
         against the names seen so far, then every link's rows are gathered straight into
         that link's own arrays (a batch holding one link is a plain slice copy)."""
-        missing = [c for c in _COLUMNS if c not in transforms.column_names]
-        if missing:
-            raise ValueError(
-                f"transforms table lacks column(s) {missing}; has {transforms.column_names}"
-            )
-        if transforms.num_rows == 0:
-            return cls({}, {})
-        names: dict[tuple[str, str], int] = {}
-        batches = [_Batch.of(b, names) for b in transforms.select(list(_COLUMNS)).to_batches()]
-        batches = [b for b in batches if b.code.size]
-        counts = np.zeros(len(names), np.int64)
-        for b in batches:
-            counts[b.present] += b.counts
+        return cls.from_parts((), transforms)
+
+    @classmethod
+    def from_parts(cls, parts: Sequence[LinkRows], transforms: pa.Table | None = None) -> TfTree:
+        """The tree of ``parts`` (each one link's samples) followed by the rows of a
+        TRANSFORMS table, as :meth:`from_table` would build it from all of them in that
+        order: each link's samples are copied once, into its own arrays."""
+        per_link: dict[tuple[str, str], list[tuple[I64, Bool, F64]]] = defaultdict(list)
+        for part in parts:
+            static = np.full(part.log_time.size, part.on_static)
+            per_link[part.parent, part.child].append((part.log_time, static, part.v))
+        if transforms is not None:
+            missing = [c for c in _COLUMNS if c not in transforms.column_names]
+            if missing:
+                raise ValueError(
+                    f"transforms table lacks column(s) {missing}; has {transforms.column_names}"
+                )
+            if transforms.num_rows:
+                names: dict[tuple[str, str], int] = {}
+                selected = transforms.select(list(_COLUMNS)).to_batches()
+                batches = [b for b in (_Batch.of(x, names) for x in selected) if b.code.size]
+                counts = np.zeros(len(names), np.int64)
+                for b in batches:
+                    counts[b.present] += b.counts
+                filled = _gather(batches, counts)
+                for name, code in names.items():
+                    per_link[name].append(filled[code])
         links: dict[tuple[str, str], Link] = {}
         data: dict[tuple[str, str], _Data] = {}
-        filled = _gather(batches, counts)
-        for name, code in names.items():
-            t, static, v = filled[code]
+        for name, got in per_link.items():
+            if len(got) == 1 and transforms is not None and not parts:
+                t, static, v = got[0]  # gathered for this tree alone: cleaned in place
+            else:
+                t = np.concatenate([g[0] for g in got])
+                static = np.concatenate([g[1] for g in got])
+                v = np.concatenate([g[2] for g in got], axis=1)
+            if t.size == 0:
+                continue
             built = _build(name, t, static, v)
             if built is not None:
                 links[name], data[name] = built
@@ -368,6 +401,25 @@ class TfTree:
             rows["topic"].append(topic)
         rows["stamp_ns"] = list(rows["log_time_ns"])
         return pa.table(rows, schema=TRANSFORMS_SCHEMA)
+
+    def tail_parts(self, before_ns: int | None = None) -> list[LinkRows]:
+        """:meth:`tail` as :class:`LinkRows`, for :meth:`from_parts`."""
+        out: list[LinkRows] = []
+        for (parent, child), link in self._links.items():
+            d = self._data[(parent, child)]
+            if link.kind is LinkKind.STATIC:
+                i, static = 0, link.published > 1  # as tail() says: see there
+            else:
+                n = (
+                    d.times.size
+                    if before_ns is None
+                    else int(np.searchsorted(d.times, before_ns, side="left"))
+                )
+                if n == 0:
+                    continue
+                i, static = n - 1, False
+            out.append(LinkRows(parent, child, d.times[i : i + 1], d.v[:, i : i + 1], static))
+        return out
 
     def static_pose(self, world: str, target: str) -> Pose:
         """The constant ``T_world_target`` of an all-static chain (e.g. ``T_W_O``)."""

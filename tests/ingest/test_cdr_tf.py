@@ -13,7 +13,7 @@ from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer
 
 from ingest import wellknown as wk
-from ingest.cdr_tf import decode_tf_columnar
+from ingest.cdr_tf import decode_tf_columnar, decode_tf_links
 from ingest.reader import read_log
 from ingest.schema import Role
 
@@ -152,3 +152,57 @@ def test_mixed_layouts_bad_messages_and_odd_names_match_the_ros2_decoder(tmp_pat
     assert sum(r[1].size for r in rest) == 1
     assert sum(lost.values()) == 2
     assert table.num_rows == len(want)
+
+
+def test_link_blocks_are_the_columnar_rows_grouped_by_link(tmp_path: Path) -> None:
+    """decode_tf_links (the TF tree's own path) decodes, loses and leaves the same
+    messages as decode_tf_columnar, its samples grouped by link."""
+    rng = np.random.default_rng(3)
+    msgs: list[tuple[str, int, list[dict[str, Any]]]] = []
+    for i in range(300):
+        t = T0 + i * 4_000_000
+        arm = [
+            _tf("base_link", "link_a", t, rng.normal(size=3), _unit(rng)),
+            _tf("link_a", "flange", t, rng.normal(size=3), _unit(rng)),
+        ]
+        if i in (5, 71):
+            arm[i % 2]["transform"]["translation"]["x"] = float("inf")
+        if i == 40:
+            arm[1]["transform"]["rotation"]["x"] = 2.0
+        msgs.append(("/tf", t, arm))
+        if i % 40 == 0:
+            msgs.append(("/tf", t + 1, [_tf("map", "odom", t, rng.normal(size=3), _unit(rng))]))
+        if i == 150:
+            msgs.append(("/tf", t + 3, []))
+    path = tmp_path / "tf.mcap"
+    _write(path, msgs)
+    with path.open("rb") as f:
+        payloads = [(m.data, m.log_time) for _s, _c, m in make_reader(f).iter_messages()]
+    buf = np.frombuffer(b"".join(p for p, _ in payloads), np.uint8)
+    lengths = np.array([len(p) for p, _ in payloads], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    log_times = np.array([t for _, t in payloads], np.int64)
+    half = len(payloads) // 2  # two pieces
+    pieces = [
+        (buf, starts[:half], lengths[:half], log_times[:half]),
+        (buf, starts[half:], lengths[half:], log_times[half:]),
+    ]
+    table, lost, rest = decode_tf_columnar(pieces, "/tf")
+    blocks, lost_b, rest_b = decode_tf_links(pieces)
+    assert (
+        lost_b == lost == {"non-finite coordinates": 2, "orientation is not a unit quaternion": 1}
+    )
+    assert [r[1].tolist() for r in rest_b] == [r[1].tolist() for r in rest]
+    cols = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
+    for link in {(b.parent, b.child) for b in blocks}:
+        mine = [b for b in blocks if (b.parent, b.child) == link]
+        got_t = np.concatenate([b.log_time for b in mine])
+        got_v = np.concatenate([b.v for b in mine], axis=1)
+        rows = table.filter(
+            (np.asarray(table.column("parent_frame").to_pylist()) == link[0])
+            & (np.asarray(table.column("child_frame").to_pylist()) == link[1])
+        )
+        order = np.argsort(got_t, kind="stable")
+        np.testing.assert_array_equal(got_t[order], rows.column("log_time_ns").to_numpy())
+        want = np.vstack([rows.column(c).to_numpy() for c in cols])
+        np.testing.assert_array_equal(got_v[:, order], want)

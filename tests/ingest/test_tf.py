@@ -520,3 +520,44 @@ def test_tail_carries_a_stretch_of_the_log_into_the_next() -> None:
     kinds = {(lk.parent, lk.child): lk.kind for lk in second.links}
     assert kinds[("map", "odom")] is LinkKind.DYNAMIC  # seen once before the cut only
     assert kinds[("arm", "tool")] is LinkKind.STATIC
+
+
+def test_from_parts_is_from_table_of_the_same_rows_and_carries_its_tail() -> None:
+    rng = np.random.default_rng(21)
+    l1 = moving(rng, 300, 0, 4_000_000)
+    l2 = moving(rng, 200, 3_000_000, 6_000_000)
+    tool = (np.array([T0]), rng.uniform(-50, 50, 3), quats(rng, 1)[0])
+    table = pa.concat_tables(
+        [
+            rows("base", "a", *l1),
+            rows("a", "b", *l2),
+            rows("b", "tool0", *tool, topic="/tf_static"),
+        ]
+    )
+
+    def part(parent: str, child: str, link: tuple, k: slice, static: bool = False):
+        t, xyz, q = link
+        v = np.vstack(
+            [np.broadcast_to(xyz, (len(t), 3))[k].T, np.broadcast_to(q, (len(t), 4))[k].T]
+        )
+        return tfmod.LinkRows(parent, child, np.asarray(t)[k], np.ascontiguousarray(v), static)
+
+    parts = [
+        part("base", "a", l1, slice(0, 120)),
+        part("a", "b", l2, slice(None)),
+        part("base", "a", l1, slice(120, None)),
+    ]
+    whole = TfTree.from_table(table)
+    mixed = TfTree.from_parts(parts, rows("b", "tool0", *tool, topic="/tf_static"))
+    assert mixed.links == whole.links
+    ts = tree_times = whole.sample_times("base", "tool0")
+    a, b = whole.lookup("base", "tool0", ts), mixed.lookup("base", "tool0", tree_times)
+    np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_array_equal(a.xyz_mm[a.valid], b.xyz_mm[b.valid])
+    np.testing.assert_array_equal(a.quat_wxyz[a.valid], b.quat_wxyz[b.valid])
+    # tail_parts says what tail says
+    cut = int(l2[0][100])
+    via_table = TfTree.from_table(whole.tail(cut))
+    via_parts = TfTree.from_parts(whole.tail_parts(cut))
+    assert via_table.links == via_parts.links
+    assert {lk.kind for lk in via_parts.links} == {LinkKind.STATIC}
