@@ -14,7 +14,7 @@ import mmap
 import os
 import struct
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -406,6 +406,8 @@ class _Account:
     reasons: Counter[str] = field(default_factory=Counter)
     decoder: MappedDecoder | None = None  # a channel selected by the mapping
     ignore_reason: str | None = None
+    # A mapped log's CDR TF channel: its messages go to the resolver's tree (Resolver.tf_sink)
+    tf_sink: Callable[[list[Piece], str], tuple[Counter[str], list[Piece]]] | None = None
 
     @classmethod
     def for_channel(
@@ -446,6 +448,12 @@ class _Account:
             self.lost += n
             self.reasons[f"unsupported message encoding {self.channel.message_encoding!r}"] += n
             return None
+        if self.tf_sink is not None and self.channel.message_encoding == wk.ENCODING_CDR:
+            lost, pieces = self.tf_sink(pieces, self.channel.topic)
+            self.lost += sum(lost.values())
+            self.reasons.update(lost)
+            if not pieces:  # the rest (irregular messages) are decoded one by one below
+                return None
         if self.decoder is not None:
             return self._feed_mapped(self.decoder, pieces)
         got = decode_channel(
@@ -462,8 +470,9 @@ class _Account:
         return got.table
 
     def _feed_mapped(self, decoder: MappedDecoder, pieces: list[Piece]) -> pa.Table:
+        before = decoder.one_by_one
         table, lost, ignored = decoder.decode(pieces)
-        self.slow += sum(p[1].size for p in pieces)  # message paths: one by one
+        self.slow += decoder.one_by_one - before
         self.lost += sum(lost.values())
         self.ignored += sum(ignored.values())
         self.reasons.update(lost)
@@ -534,6 +543,8 @@ class LogReader:
             if acc is None:
                 channel = raw.channels[cid].channel
                 acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
+                if resolver is not None and acc.role is Role.TRANSFORM and acc.decoder is None:
+                    acc.tf_sink = resolver.tf_sink
             table = acc.feed(pieces)
             if table is None or acc.role is None or not table.num_rows:
                 return
