@@ -22,9 +22,10 @@ parameter of a chunk is held the steps are solved in the body frame and mapped t
 parameters (:func:`_body_step`, the same iterates), the normal matrix turned to the
 parameters once, for the sigmas.
 
-**Identifiability** (:func:`_identify`): the normal matrix at the identity, scaled per
-unit weight with the rotations times the RMS radius ``L`` of the contact points (1 on
-the diagonal for a well spread cloud), is reduced column by column in the order
+**Identifiability** (:func:`~correct.solvers.surface_linalg.identify`): the normal
+matrix at the identity, scaled per unit weight with the rotations times the RMS radius
+``L`` of the contact points (1 on the diagonal for a well spread cloud), is reduced
+column by column in the order
 *translations first* — at each step the free translation with the largest remaining
 Schur complement (pivoting: the axis closest to the measured normals) — *then C, A, B*.
 A parameter is solved when its Schur complement given the parameters already chosen
@@ -46,8 +47,8 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Iterable
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -66,9 +67,7 @@ from correct.solvers.fit import (
     PoseFit,
     _check_mask,
     _check_points,
-    _cross,
     _flag,
-    _in_chunks,
     _locked,
     _no_reasons,
     _quat_planes,
@@ -76,32 +75,46 @@ from correct.solvers.fit import (
 )
 from correct.solvers.lsq import lsq6
 from correct.solvers.surface_linalg import (
+    back_substitute,
     centring,
     congruent_fast,
     congruent_inverse_fast,
     factor,
+    identify,
     inverse,
-    mm,
-    mm_t,
+    largest_eigenvalue,
+    quat_from_trig,
     rot_axes,
-    solve_augmented,
+    rot_axes_trig,
     solve_factored,
+)
+from correct.solvers.surface_model import (
+    _NEAR_ATOL,
+    _NORMAL_MIN,
+    _augmented,
+    _body_step,
+    _converged,
+    _gradient,
+    _hold,
+    _normal_equations,
+    _scale,
+    _scaled,
+    _scales,
+    _Stats,
+    _stats,
+    _to_params,
+    _to_step,
 )
 
 __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "surface_mask"]
 
 DEFAULT_RANK_TOL = 1e-6
-# Rotations in the order they are kept (the contract holds B first, then A, then C).
-_KEEP_ROTATIONS = (1, 0, 2)
 _ITERATIONS = 30
-# A relative step (rad, mm) below which Gauss-Newton stops: the next one, of the order of
-# this one squared (or this one times the residuals' tiny curvature), is below 1e-11.
-_STEP_ATOL = 1e-6
-# A relative step below which the next one is expected to converge (its square, times
-# the residuals' curvature, is far below _STEP_ATOL).
-_NEAR_ATOL = 1e-3
-_POWER_STEPS = 4
-_NORMAL_MIN = 1e-9
+# Parts per chunk: a chunk's (6, 6, n) planes (1.2 MB) stay in the 2 MB L2 cache
+# (8,192, the point solvers' chunk, measured 10 % slower).
+_CHUNK = 4096
+# Evaluations of the normal equations in :func:`_free_fit` before its chord step.
+_FREE_EVALS = 4
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -134,381 +147,6 @@ def dofs_text(solved: Bool) -> list[str | None]:
     """``parts/dofs`` of ``(n, 6)`` flags: the solved names joined by ``,``; None if none."""
     names = np.array(PARAMS, dtype=object)
     return [",".join(names[row]) if row.any() else None for row in np.asarray(solved, bool)]
-
-
-@dataclass(frozen=True)
-class _Stats:
-    """What the iterations need of one chunk, as planes (batch axis last)."""
-
-    w: F64  # (k, n) weights of the used features
-    ws: F64  # (k, n) weights of the used surface points
-    nt: F64  # (3, k, n) nominal points
-    mt: F64  # (3, k, n) measured points
-    nn: F64  # (3, k, n) unit normals, 0 for point features
-    surf: Bool  # (k, n)
-    all_surface: bool  # every feature of the chunk is a surface point
-    any_surface: bool
-    any_point: bool
-    wsum: F64  # (n,)
-    wp: F64  # (n,) Σ w of the point features
-    s1: F64  # (3, n) Σ w p over point features
-    cp: F64  # (3, 3, n) Σ w (|p|² I - p pᵀ) over point features
-    m1: F64  # (3, n) Σ w m over point features
-    m2: F64  # (3, 3, n) Σ w p mᵀ over point features
-    e_mat: F64  # (3, 3, n) E = Σ w u uᵀ: Σ w n nᵀ over surface points + Σ w I over points
-    v: F64  # (6, k, n) rows √w c (scratch, per evaluation) and √w n of the surface points
-    known: Bool  # (n,) every used feature has a known sigma
-    n_eq: F64  # (n,) equations used: 3 per point, 1 per surface point
-
-
-def _plane_normals(raw: F64 | None, k: int, n: int) -> tuple[F64, Bool]:
-    """:func:`surface_mask` of one chunk on ``(3, k, n)`` planes of the given normals
-    (the same numbers): unit normals (0 for point features) and the ``(k, n)`` flags."""
-    if raw is None:
-        return np.zeros((3, k, n)), np.zeros((k, n), dtype=bool)
-    x, y, z = raw
-    surf = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
-    if surf.all():
-        length = np.sqrt(x * x + y * y + z * z)
-        if np.any(~(length > _NORMAL_MIN)):
-            raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
-        out: F64 = raw / length
-        return out, surf
-    xs, ys, zs = (np.where(surf, c, 0.0) for c in (x, y, z))
-    length = np.sqrt(xs * xs + ys * ys + zs * zs)
-    if np.any(surf & ~(length > _NORMAL_MIN)):
-        raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
-    unit: F64 = np.where(surf, raw / np.where(surf, length, 1.0), 0.0)
-    return unit, surf
-
-
-def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats:
-    """The chunk's planes and feature sums; ``nrm`` the given normals (NaN rows for point
-    features, None: all points)."""
-    every = bool(used.all())
-    if every and bool((sig > 0.0).all()):  # :func:`~correct.solvers.fit._weights`
-        known = np.ones(sig.shape[0], dtype=bool)
-        w = np.ascontiguousarray((1.0 / np.maximum(sig, _SIGMA_FLOOR_MM) ** 2).T)
-    else:
-        known = np.asarray(np.all((sig > 0.0) | ~used, axis=1), dtype=bool)
-        inv_var = 1.0 / np.where(sig > 0.0, np.maximum(sig, _SIGMA_FLOOR_MM), 1.0) ** 2
-        w = np.ascontiguousarray(np.where(used, np.where(known[:, None], inv_var, 1.0), 0.0).T)
-    used_t = used.T
-    nt = np.ascontiguousarray(nom.transpose(2, 1, 0))
-    mt = np.ascontiguousarray(meas.transpose(2, 1, 0))
-    k, n = w.shape
-    raw = None if nrm is None else np.ascontiguousarray(nrm.transpose(2, 1, 0))
-    nnt, surf_t = _plane_normals(raw, k, n)
-    all_surface = bool(surf_t.all())
-    if all_surface:
-        wpt, ws = np.zeros_like(w), w
-        any_point = False
-        n_eq = np.full(n, float(k)) if every else used.sum(axis=1, dtype=np.float64)
-    else:
-        wpt = np.where(surf_t, 0.0, w)
-        ws = np.where(surf_t, w, 0.0)
-        any_point = bool(np.any(~surf_t & (w > 0.0)))
-        n_eq = np.sum(np.where(used_t, np.where(surf_t, 1.0, 3.0), 0.0), axis=0)
-    s1, m1 = np.zeros((3, n)), np.zeros((3, n))
-    s2, m2 = np.zeros((3, 3, n)), np.zeros((3, 3, n))
-    v = np.empty((6, k, n))
-    e_mat = np.einsum("ikn,jkn->ijn", ws * nnt, nnt)  # Σ w n nᵀ over surface points
-    np.multiply(np.sqrt(ws), nnt, out=v[3:])  # √w n: √w c and √w r from it
-    wp = wpt.sum(axis=0)
-    if any_point:  # else every point sum is 0
-        for i in range(3):
-            wpn_i = wpt * nt[i]
-            s1[i] = wpn_i.sum(axis=0)
-            m1[i] = _dot(wpt, mt[i])
-            for j in range(3):
-                m2[i, j] = _dot(wpn_i, mt[j])
-                if j <= i:
-                    s2[i, j] = s2[j, i] = _dot(wpn_i, nt[j])
-        for i in range(3):
-            e_mat[i, i] += wp
-    cp = -s2
-    tr = s2[0, 0] + s2[1, 1] + s2[2, 2]
-    for i in range(3):
-        cp[i, i] += tr
-    return _Stats(
-        w=w,
-        ws=ws,
-        nt=nt,
-        mt=mt,
-        nn=nnt,
-        surf=surf_t,
-        all_surface=all_surface,
-        any_surface=bool(np.any(surf_t & (w > 0.0))),
-        any_point=any_point,
-        wsum=w.sum(axis=0),
-        wp=wp,
-        s1=s1,
-        cp=cp,
-        m1=m1,
-        m2=m2,
-        e_mat=e_mat,
-        v=v,
-        known=known,
-        n_eq=n_eq,
-    )
-
-
-def _augmented(st: _Stats, rot: F64 | None, t: F64) -> F64:
-    """The body-frame normal equations at ``(R, t)`` (``rot`` None: the identity) as
-    :func:`~correct.solvers.surface_linalg.solve_augmented` takes them, ``(7, 6, n)``:
-    ``H = [[C, D], [Dᵀ, E]]`` in rows 0-5 (``C = Σ w c cᵀ, D = Σ w c uᵀ, E = Σ w u uᵀ``,
-    moment ``c = q × u`` and direction ``u`` of every equation, ``u`` fixed in ``{M}``;
-    columns 0-2 and ``E`` in full, the rest unset) and the gradient ``(gc, gu) = -Σ w r
-    (c, u)`` in row 6.
-
-    Surface points: one contraction of the rows ``w c, w n`` with ``c, r`` gives ``C``,
-    ``Dᵀ``, ``gc`` and ``gu`` at once. Point features: closed forms in their moments (at the
-    nominal: ``J``'s lever is ``p``), ``C = Σ w (|p|² I - p pᵀ)``, ``D = [Σ w p]×``,
-    ``gc = Σ w p × q``, ``gu = Σ w (q - p)`` with ``q = Rᵀ (m - t)``.
-    """
-    n = t.shape[1]
-    a = np.empty((7, 6, n))
-    a[3:6, 3:6] = st.e_mat
-    if st.any_surface:
-        if rot is None:
-            q = st.mt
-        else:  # q = Rᵀ m - Rᵀ t (one fused contraction each)
-            q = np.einsum("jin,jkn->ikn", rot, st.mt)
-            q -= np.einsum("jin,jn->in", rot, t)[:, None, :]
-        # With the weight's root in the normal: √w r and √w c = q × √w n, and the rows
-        # (√w c, √w n) contracted with (√w c, √w r) give C, Dᵀ and the gradient.
-        wn = st.v[3:]
-        e = q - st.nt
-        e *= wn
-        r = e[0] + e[1]
-        r += e[2]
-        nx, ny, nz = wn
-        c = st.v[:3]
-        np.multiply(q[1], nz, out=c[0])
-        c[0] -= q[2] * ny
-        np.multiply(q[2], nx, out=c[1])
-        c[1] -= q[0] * nz
-        np.multiply(q[0], ny, out=c[2])
-        c[2] -= q[1] * nx
-        np.einsum("akn,bkn->abn", st.v, c, out=a[:6, :3])
-        np.einsum("akn,kn->an", st.v, r, out=a[6])
-    else:
-        a[:6, :3] = 0.0
-        a[6] = 0.0
-    if st.any_point:
-        a[:3, :3] += st.cp
-        s1 = st.s1  # Dᵀ = -[Σ w p]×
-        a[3, 1] += s1[2]
-        a[3, 2] -= s1[1]
-        a[4, 0] -= s1[2]
-        a[4, 2] += s1[0]
-        a[5, 0] += s1[1]
-        a[5, 1] -= s1[0]
-        if rot is None:
-            m2r, rt_t, rt_m1 = st.m2, np.zeros((3, n)), st.m1
-        else:
-            m2r = mm(st.m2, rot)
-            rt_t = rot[0] * t[0] + rot[1] * t[1] + rot[2] * t[2]
-            rt_m1 = rot[0] * st.m1[0] + rot[1] * st.m1[1] + rot[2] * st.m1[2]
-        gc = np.stack([m2r[1, 2] - m2r[2, 1], m2r[2, 0] - m2r[0, 2], m2r[0, 1] - m2r[1, 0]])
-        gc -= _cross(st.s1, rt_t)
-        a[6, :3] += gc
-        a[6, 3:] += rt_m1 - st.wp * rt_t - st.s1
-    return a
-
-
-def _normal_equations(st: _Stats, angles: F64, t: F64) -> tuple[F64, F64]:
-    """``H = Σ w J Jᵀ`` ``(6, 6, n)`` and ``g = -Σ w J r`` ``(6, n)`` at ``(angles, t)``;
-    the Gauss-Newton step is ``H⁻¹ g``. In the body frame first (:func:`_augmented`), then
-    to the parameters (:func:`_to_params`)."""
-    rot, axes = rot_axes(angles)
-    a = _augmented(st, rot, t)
-    return _to_params(a, rot, axes), _gradient(a, rot, axes)
-
-
-def _gradient(a: F64, rot: F64 | None, axes: F64 | None) -> F64:
-    """``g`` ``(6, n)`` in the parameters of :func:`_augmented`'s: ``g_θ = Fᵀ gc``,
-    ``g_t = R gu``."""
-    gc, gu = a[6, :3], a[6, 3:]
-    g = np.empty((6, a.shape[2]))
-    if rot is None or axes is None:
-        g[:3] = gc[_IDENTITY_AXES]
-        g[3:] = gu
-    else:
-        g[:3] = axes[:, 0] * gc[0] + axes[:, 1] * gc[1] + axes[:, 2] * gc[2]
-        g[3:] = rot[:, 0] * gu[0] + rot[:, 1] * gu[1] + rot[:, 2] * gu[2]
-    return g
-
-
-def _to_params(a: F64, rot: F64 | None, axes: F64 | None) -> F64:
-    """:func:`_augmented`'s normal matrix in the parameters: ``ω = F dθ`` with the body
-    axes ``F``, ``dt`` in ``{O}`` (``τ = Rᵀ dt``): ``H_θθ = Fᵀ C F``, ``H_θt = Fᵀ D Rᵀ``,
-    ``H_tt = R E Rᵀ``. Every 3×3 product is one stacked plane product
-    (:func:`~correct.solvers.surface_linalg.mm`); at the identity ``R = I`` and ``F`` is
-    a permutation, so the products are skipped (the same numbers)."""
-    n = a.shape[2]
-    c_mat, e_mat = a[:3, :3], a[3:6, 3:6]
-    d_mat = a[3:6, :3].transpose(1, 0, 2)
-    h = np.empty((6, 6, n))
-    if rot is None or axes is None:
-        perm = _IDENTITY_AXES  # f_A = x, f_C = z, f_B = y
-        h_aa = c_mat[perm][:, perm]
-        h_at = d_mat[perm]
-        h[3:, 3:] = e_mat
-    else:
-        h_aa = mm(axes, mm_t(c_mat, axes))
-        h_at = mm(axes, mm_t(d_mat, rot))
-        h[3:, 3:] = mm_t(mm(rot, e_mat), rot)
-    for i in range(3):
-        for j in range(i + 1):
-            h[i, j] = h[j, i] = h_aa[i, j]
-    h[:3, 3:] = h_at
-    h[3:, :3] = h_at.transpose(1, 0, 2)
-    return h
-
-
-def _body_step(a: F64, rot: F64, axes: F64) -> tuple[F64, Bool]:
-    """The Gauss-Newton step in the parameters, solved in the body frame (every parameter
-    free): ``[[C, D], [Dᵀ, E]] (ω, τ) = (gc, gu)``, then ``dt = R τ`` and ``dθ`` from
-    ``ω = Σ_a dθ_a f_a`` — the parameters' step exactly (``J_θ = J_body M`` with ``M``
-    invertible), without turning ``H`` to the parameters. ``(6, n)`` step and the
-    ``(n,)`` singular flags."""
-    d, singular = solve_augmented(a)
-    wx, wy, wz = d[0], d[1], d[2]
-    # ω = dA f_A + dC f_C + dB f_B, f_A = (cB, 0, sB), f_C = (-cA sB, sA, cA cB), f_B = y.
-    cb, sb, sa = axes[0, 0], axes[0, 2], axes[1, 1]
-    ca = axes[1, 2] * cb - axes[1, 0] * sb
-    step = np.empty((6, a.shape[2]))
-    step[0] = cb * wx + sb * wz
-    step[1] = (cb * wz - sb * wx) / ca
-    step[2] = wy - sa * step[1]
-    step[3:] = rot[:, 0] * d[3] + rot[:, 1] * d[4] + rot[:, 2] * d[5]
-    return step, singular
-
-
-_IDENTITY_AXES = [0, 2, 1]
-
-
-def _dot(a: F64, b: F64) -> F64:
-    """``Σ_k a[k] b[k]`` of ``(k, n)`` arrays (einsum fuses it: 3× a multiply-and-sum)."""
-    out: F64 = np.einsum("kn,kn->n", a, b)
-    return out
-
-
-def _hold(h: F64, held: Bool) -> F64:
-    """``h`` with the held parameters' rows and columns replaced by the identity's (``h``
-    itself when nothing is held)."""
-    if not held.any():
-        return h
-    out = h.copy()
-    for i in np.flatnonzero(held.any(axis=1)).tolist():
-        out[i] = np.where(held[i], 0.0, out[i])
-        out[:, i] = np.where(held[i], 0.0, out[:, i])
-        out[i, i] = np.where(held[i], 1.0, out[i, i])
-    return out
-
-
-def _scale(st: _Stats) -> tuple[F64, F64]:
-    """``(n,)`` RMS radius and ``(3, n)`` weighted centroid of the contact points (points:
-    nominal, surfaces: measured)."""
-    w_surf = np.einsum("kn,ikn->in", st.ws, st.mt)
-    safe = np.where(st.wsum > 0.0, st.wsum, 1.0)
-    centre = (st.s1 + w_surf) / safe
-    sq = st.cp[0, 0] + st.cp[1, 1] + st.cp[2, 2]  # 2 Σ w |p|² over point features
-    sq = 0.5 * sq + np.einsum("kn,ikn,ikn->n", st.ws, st.mt, st.mt)
-    radius = np.sqrt(np.maximum(sq / safe - np.sum(centre * centre, axis=0), 0.0))
-    return np.asarray(radius), centre
-
-
-def _scales(st: _Stats, radius: F64) -> tuple[F64, F64]:
-    """``(n,)`` the scaling of :func:`_scaled` as a congruence ``s_i s_j``: ``s`` of the
-    angles and of the translations."""
-    inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
-    root = 1.0 / np.sqrt(np.where(st.wsum > 0.0, st.wsum, 1.0))
-    return inv * root, root
-
-
-def _converged(step: F64, x: F64, atol: float = _STEP_ATOL) -> Bool:
-    """``(n,)`` every parameter's step is below ``atol`` (relative)."""
-    small = np.abs(x)
-    small += 1.0
-    small *= atol
-    out: Bool = np.all(np.abs(step) <= small, axis=0)
-    return out
-
-
-def _scaled(h: F64, st: _Stats, radius: F64) -> F64:
-    """Per unit weight, with the angles in units of ``1/radius`` (arc length at the RMS
-    radius): 1 on the diagonal for a well spread cloud."""
-    inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
-    per = 1.0 / np.where(st.wsum > 0.0, st.wsum, 1.0)
-    inv_per = inv * per
-    out = np.empty_like(h)
-    np.multiply(h[:3, :3], inv * inv_per, out=out[:3, :3])
-    np.multiply(h[:3, 3:], inv_per, out=out[:3, 3:])
-    np.multiply(h[3:, :3], inv_per, out=out[3:, :3])
-    np.multiply(h[3:, 3:], per, out=out[3:, 3:])
-    return out
-
-
-def _eliminate(s: F64, j: int, take: Bool, rest: list[int]) -> None:
-    """One Schur-complement step on column ``j`` where ``take``, over the entries
-    ``rest`` still to be decided (in place)."""
-    if not take.any():
-        return
-    f = np.where(take, 1.0 / np.where(take, s[j, j], 1.0), 0.0)
-    for a in rest:
-        sa = s[a, j] * f
-        for b in rest:
-            if b <= a:
-                s[a, b] -= sa * s[j, b]
-                s[b, a] = s[a, b]
-
-
-def _identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
-    """``(6, n)`` the parameters the features determine, among ``candidates`` (module
-    docstring: translations first, pivoting, then ``C, A, B``)."""
-    s = hs.copy()
-    chosen = np.zeros_like(candidates)
-    for _ in range(3):
-        diag = np.where(candidates[3:] & ~chosen[3:], np.einsum("iin->in", s[3:, 3:]), -np.inf)
-        best = np.argmax(diag, axis=0)
-        take = np.max(diag, axis=0) > rank_tol
-        if not take.any():
-            break
-        pivot = (best + 3)[None, None, :]
-        chosen[3:] |= take & (best == np.arange(3)[:, None])
-        # One Schur-complement step on each part's pivot column (none where not taken):
-        # s_ab -= (s_aj / s_jj) s_jb, the order of :func:`_eliminate`'s operations.
-        col = np.take_along_axis(s, pivot, axis=1)[:, 0, :]  # s[:, j]
-        piv = np.take_along_axis(col, pivot[0], axis=0)[0]
-        f = np.where(take, 1.0 / np.where(take, piv, 1.0), 0.0)
-        s -= (col * f)[:, None, :] * col[None, :, :]
-    order = list(_KEEP_ROTATIONS)
-    for pos, j in enumerate(order):
-        take = candidates[j] & (s[j, j] > rank_tol)
-        chosen[j] = take
-        _eliminate(s, j, take, order[pos + 1 :])
-    return chosen
-
-
-def _largest_eigenvalue(h: F64, keep: Bool) -> F64:
-    """Power iteration for the largest eigenvalue of ``h`` on the ``keep`` coordinates."""
-    # Start from the column of the largest diagonal entry (its eigenvector's direction
-    # dominates there), a few steps then suffice.
-    every = bool(keep.all())
-    diag = np.einsum("iin->in", h)
-    col = np.argmax(diag if every else np.where(keep, diag, -np.inf), axis=0)
-    v = np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :]
-    if not every:
-        v = np.where(keep, v, 0.0)
-    for _ in range(_POWER_STEPS):
-        hv = np.einsum("ijn,jn->in", h, v)
-        lam = np.sqrt(np.einsum("in,in->n", hv, hv))
-        lam[~(lam > 0.0)] = 1.0
-        v = np.divide(hv, lam, out=hv)
-    hv = np.einsum("ijn,jn->in", h, v)
-    return np.asarray(np.einsum("in,in->n", v, hv))
 
 
 def _names(flags: Bool) -> list[str]:
@@ -572,7 +210,8 @@ def lsq_surface(
         # A row of all False leaves that part to identification.
         fixed = np.where(fixed.any(axis=1, keepdims=True), fixed, np.asarray(free)[None, :])
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
-    return _in_chunks(
+    return _in_chunks_of(
+        _CHUNK,
         n,
         lambda sl: _lsq_surface(
             nom[sl],
@@ -588,6 +227,40 @@ def lsq_surface(
             max_condition,
         ),
     )
+
+
+def _in_chunks_of(size: int, n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
+    """:func:`~correct.solvers.fit._in_chunks` with chunks of ``size`` parts: each
+    chunk's planes copied into the full-size result while still in the cache."""
+    if n <= size:
+        return solve(slice(None))
+    joined: dict[str, Any] = {}
+    planes: dict[str, npt.NDArray[np.generic]] = {}
+    texts: dict[str, list[str]] = {"reason": [], "notes": []}
+    for lo in range(0, n, size):
+        fit = solve(slice(lo, lo + size))
+        hi = lo + fit.n_parts
+        for f in dataclasses.fields(PoseFit):
+            value = getattr(fit, f.name)
+            if f.name in texts:
+                texts[f.name].extend(value)
+            elif not isinstance(value, np.ndarray):
+                joined.setdefault(f.name, value)
+            elif f.name in planes or (
+                f.name not in joined and value.ndim > 1 and value.T.flags.c_contiguous
+            ):
+                if f.name not in planes:
+                    planes[f.name] = np.empty((*value.T.shape[:-1], n), dtype=value.dtype)
+                planes[f.name][..., lo:hi] = value.T
+            else:
+                if f.name not in joined:
+                    joined[f.name] = np.empty((n, *value.shape[1:]), dtype=value.dtype)
+                joined[f.name][lo:hi] = value
+    for name, plane in planes.items():
+        joined[name] = plane.T
+    for name, values in texts.items():
+        joined[name] = tuple(values)
+    return PoseFit(**joined)
 
 
 def _start(nom: F64, meas: F64, sig: F64, surf: Bool, used: Bool) -> tuple[F64, F64]:
@@ -616,8 +289,200 @@ def _lsq_surface(
     rank_tol: float,
     max_condition: float | None,
 ) -> PoseFit:
-    n = nom.shape[0]
     st = _stats(nom, meas, sig, nrm, used)
+    if (
+        fixed is None
+        and all(free)
+        and iterations >= _FREE_EVALS
+        and bool((st.wsum > 0.0).all())
+        and bool((st.n_eq >= 6.0).all())
+    ):
+        # Every parameter free and enough equations for all six: the fast path, with the
+        # parts it cannot vouch for solved again by the general one.
+        fit, fail = _free_fit(st, nom, meas, sig, used, rank_tol, max_condition)
+        idx = np.flatnonzero(fail)
+        if idx.size:
+            sub_nrm = None if nrm is None else nrm[idx]
+            sub = _general(_stats(nom[idx], meas[idx], sig[idx], sub_nrm, used[idx]),
+                           nom[idx], meas[idx], sig[idx], used[idx], free, None,
+                           constrained[idx], iterations, rank_tol, max_condition)  # fmt: skip
+            fit = _overwrite(fit, idx, sub)
+        return fit
+    return _general(st, nom, meas, sig, used, free, fixed, constrained, iterations,
+                    rank_tol, max_condition)  # fmt: skip
+
+
+def _free_fit(
+    st: _Stats,
+    nom: F64,
+    meas: F64,
+    sig: F64,
+    used: Bool,
+    rank_tol: float,
+    max_condition: float | None,
+) -> tuple[PoseFit, Bool]:
+    """The fit of a chunk with every parameter free, and the ``(n,)`` parts it does not
+    vouch for (to be solved by :func:`_general`).
+
+    Identification: the identity's system factored in :func:`identify`'s order
+    (translations, then ``C, A, B``: :func:`_identity_order`) — the pivots of the
+    rotations are their Schur complements given the translations — and the greedy
+    translation pivots of ``E`` (:func:`_translations_determined`): a part all of whose
+    pivots exceed ``rank_tol`` has all six solved whatever the order within the
+    translations; the others are left to :func:`identify`. That factor is also the
+    first step's. Gauss-Newton in the body frame until every step is below
+    ``_NEAR_ATOL`` (relative; at most ``_FREE_EVALS`` evaluations); the last step is
+    then checked and refined by a chord step: the gradient at the new iterate with the
+    last evaluation's factor, the Newton step to a relative ``1e-6`` or so (its iterate
+    moved by at most ``_NEAR_ATOL``), at a third of an evaluation. A part
+    is vouched for when that step is below ``_STEP_ATOL`` (:func:`_converged`, the
+    criterion of :func:`_general`; the next one would be of the order of its square).
+    The sigmas come from the last evaluation's normal matrix (its iterate within that
+    last step of the solution: a few 1e-7 relative at most).
+    """
+    n = st.wsum.shape[0]
+    aug0 = _augmented(st, None, np.zeros((3, n)))
+    low0, sing0 = factor(_identity_order(aug0))
+    radius, centre = _scale(st)
+    fail = sing0 | ~_all_determined(low0, st, radius, rank_tol)
+    angles, t = _start(nom, meas, sig, st.surf.T, used)
+    x = np.concatenate([angles, t])
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        rot: F64 | None = None
+        axes: F64 | None = None
+        in_order = False  # the factor in :func:`_identity_order`'s order
+        if np.any(x):
+            rot, axes = rot_axes(x[:3])
+            aug = _augmented(st, rot, x[3:])
+            step, singular, low = _body_step(aug, rot, axes)
+        else:
+            aug, low, singular, in_order = aug0, low0, sing0, True
+            step = _to_step(back_substitute(low0, low0[-1])[_FROM_ORDER], None, None)
+        evals = 1
+        while True:
+            if singular.any():
+                step[:, singular] = 0.0
+            x_new = x + step
+            if evals >= _FREE_EVALS or _converged(step, x_new, _NEAR_ATOL).all():
+                break
+            x = x_new
+            rot, axes = rot_axes(x[:3])
+            aug = _augmented(st, rot, x[3:])
+            step, singular, low = _body_step(aug, rot, axes)
+            in_order = False
+            evals += 1
+        # The chord step at x_new: its gradient, the last evaluation's factor.
+        rot_new, _ = rot_axes(x_new[:3])
+        g = _augmented(st, rot_new, x_new[3:], gradient_only=True)[6]
+        if in_order:
+            d = solve_factored(low[:6], g[_TO_ORDER])[_FROM_ORDER]
+        else:
+            d = solve_factored(low[:6], g)
+        delta = _to_step(d, rot, axes)
+        x_fin = x_new + delta
+        fail |= singular | ~_converged(delta, x_fin)
+    h = _to_params(aug, rot, axes)
+    low_h, sing_h = factor(h)
+    rot_f, axes_f, tr = rot_axes_trig(x_fin[:3])
+    solved = np.ones((6, n), dtype=bool)
+    fit = _finish(st, used, sig, h, low_h, sing_h, ~solved, solved, (True,) * 6,
+                  x_fin[:3], x_fin[3:], radius, centre, np.zeros(n, dtype=bool),
+                  _no_reasons(n), max_condition, (rot_f, axes_f, quat_from_trig(tr)))  # fmt: skip
+    return fit, fail
+
+
+# The identity's body-frame system in :func:`identify`'s order: τ, then ω_z, ω_x, ω_y
+# (C, A, B); _TO_ORDER takes a (ω, τ) vector to it, _FROM_ORDER back.
+_ID_ORDER = [2, 0, 1]
+_TO_ORDER = [3, 4, 5, 2, 0, 1]
+_FROM_ORDER = [4, 5, 3, 0, 1, 2]
+
+
+def _identity_order(a: F64) -> F64:
+    """:func:`_augmented`'s ``(7, 6, n)`` system (lower triangle) in the order of
+    :data:`_TO_ORDER`."""
+    b = np.empty_like(a)
+    b[:3, :3] = a[3:6, 3:6]
+    b[3:6, :3] = a[3:6, _ID_ORDER].transpose(1, 0, 2)  # D = Σ w c uᵀ, rows C, A, B
+    b[3:6, 3:6] = a[:3, :3][_ID_ORDER][:, _ID_ORDER]
+    b[6] = a[6, _TO_ORDER]
+    return b
+
+
+def _all_determined(low: F64, st: _Stats, radius: F64, rank_tol: float) -> Bool:
+    """``(n,)`` :func:`identify` would solve all six parameters (to rounding): the
+    rotations' pivots of the factor of :func:`_identity_order`'s system, scaled as
+    :func:`_scaled`, and the translations' greedy pivots all above ``rank_tol``."""
+    per = 1.0 / st.wsum
+    inv = 1.0 / np.where(radius > 0.0, radius, 1.0)
+    rs = inv * inv * per
+    ok = _translations_determined(st.e_mat * per, rank_tol)
+    for j in (3, 4, 5):
+        ok &= low[j, j] * low[j, j] * rs > rank_tol
+    return ok
+
+
+def _translations_determined(e: F64, tol: float) -> Bool:
+    """``(n,)`` the greedy pivots of :func:`identify`'s translation rounds on the
+    ``(3, 3, n)`` scaled ``E`` all exceed ``tol``."""
+    n = e.shape[2]
+    flat = e.reshape(9, n)
+    diag = flat[[0, 4, 8]]
+    j = np.argmax(diag, axis=0)
+    p1 = np.max(diag, axis=0)
+    ia = np.where(j == 0, 1, 0)
+    ib = np.where(j == 2, 1, 2)
+
+    def at(r: npt.NDArray[np.intp], c: npt.NDArray[np.intp]) -> F64:
+        out: F64 = np.take_along_axis(flat, (3 * r + c)[None], axis=0)[0]
+        return out
+
+    e_aj, e_bj = at(ia, j), at(ib, j)
+    f = 1.0 / np.where(p1 > tol, p1, 1.0)
+    s_aa = at(ia, ia) - e_aj * e_aj * f
+    s_bb = at(ib, ib) - e_bj * e_bj * f
+    s_ab = at(ia, ib) - e_aj * e_bj * f
+    p2 = np.maximum(s_aa, s_bb)
+    p3 = (s_aa * s_bb - s_ab * s_ab) / np.where(p2 > tol, p2, 1.0)
+    out: Bool = (p1 > tol) & (p2 > tol) & (p3 > tol)
+    return out
+
+
+def _overwrite(fit: PoseFit, idx: npt.NDArray[np.intp], sub: PoseFit) -> PoseFit:
+    """``fit`` with the parts ``idx`` replaced by those of ``sub`` (in place where it can)."""
+    n = fit.n_parts
+    changes: dict[str, Any] = {}
+    for f in dataclasses.fields(PoseFit):
+        value = getattr(fit, f.name)
+        new = getattr(sub, f.name)
+        if f.name in ("reason", "notes"):
+            texts = list(value)
+            for i, text in zip(idx.tolist(), new, strict=True):
+                texts[i] = text
+            changes[f.name] = tuple(texts)
+        elif isinstance(value, np.ndarray) and value.ndim and value.shape[0] == n:
+            if not value.flags.writeable:
+                value = changes[f.name] = value.copy()
+            value[idx] = new
+    return dataclasses.replace(fit, **changes) if changes else fit
+
+
+def _general(
+    st: _Stats,
+    nom: F64,
+    meas: F64,
+    sig: F64,
+    used: Bool,
+    free: tuple[bool, ...],
+    fixed: Bool | None,
+    constrained: Bool,
+    iterations: int,
+    rank_tol: float,
+    max_condition: float | None,
+) -> PoseFit:
+    """Identification, Gauss-Newton and the fit's numbers, for any locks, ``dofs`` and
+    pattern (the module docstring)."""
+    n = nom.shape[0]
     degenerate = np.zeros(n, dtype=bool)
     reasons = _no_reasons(n)
     _flag(degenerate, reasons, ~(st.wsum > 0.0), "no feature in the fit")
@@ -630,7 +495,7 @@ def _lsq_surface(
     candidates = np.broadcast_to(np.asarray(free, dtype=bool)[:, None], (6, n)).copy()
     if fixed is not None:
         candidates &= fixed.T
-    solved = _identify(_scaled(h, st, radius), candidates, rank_tol)
+    solved = identify(_scaled(h, st, radius), candidates, rank_tol)
     if fixed is not None:
         lost = (candidates & ~solved) | (fixed.T & ~candidates)
         bad = np.flatnonzero(lost.any(axis=0) & constrained & ~degenerate)
@@ -666,7 +531,7 @@ def _lsq_surface(
                 low, singular = factor(h)
                 step = solve_factored(low, _gradient(aug, rot, axes))
             else:
-                step, singular = _body_step(aug, rot, axes)
+                step, singular, _ = _body_step(aug, rot, axes)
                 low = None
             if singular.any():
                 step[:, singular] = 0.0
@@ -714,12 +579,39 @@ def _lsq_surface(
     sing_final = singular
     if low is None:
         low, sing_final = factor(_hold(h, held))
+    return _finish(st, used, sig, h, low, sing_final, held, solved, free, angles, t,
+                   radius, centre, degenerate, reasons, max_condition)  # fmt: skip
+
+
+def _finish(
+    st: _Stats,
+    used: Bool,
+    sig: F64,
+    h: F64,
+    low: F64,
+    sing_final: Bool,
+    held: Bool,
+    solved: Bool,
+    free: tuple[bool, ...],
+    angles: F64,
+    t: F64,
+    radius: F64,
+    centre: F64,
+    degenerate: Bool,
+    reasons: Obj,
+    max_condition: float | None,
+    at: tuple[F64, F64, F64 | None] | None = None,
+) -> PoseFit:
+    """Sigmas (``low``: the factor of ``h`` with the held parameters' rows and columns
+    the identity's), the condition number of the solved block and the fit's
+    :class:`PoseFit`; ``at`` the rotation, body axes and quaternion at ``angles`` if at
+    hand."""
     cov = inverse(low)
     var = np.einsum("iin->in", cov)
     sigma = np.sqrt(np.maximum(var, 0.0))
     sigma[held | sing_final[None, :]] = np.nan
     sigma[:, ~st.known] = np.nan
-    rot, axes = rot_axes(np.nan_to_num(angles))
+    rot, axes, quat = (*rot_axes(np.nan_to_num(angles)), None) if at is None else at
     tmat = centring(rot, axes, centre, solved)
     s_rot, s_t = _scales(st, radius)
     hs = congruent_fast(h, tmat, s_rot, s_t)  # Tᵀ H T, scaled
@@ -732,7 +624,7 @@ def _lsq_surface(
         inv_s = np.where(keep, inv_s, 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         condition = np.maximum(
-            _largest_eigenvalue(hs_held, ~held) * _largest_eigenvalue(inv_s, ~held), 1.0
+            largest_eigenvalue(hs_held, ~held) * largest_eigenvalue(inv_s, ~held), 1.0
         )
     condition = np.where(sing_final, np.inf, condition)
     condition = np.where(degenerate, np.nan, condition)
@@ -744,7 +636,7 @@ def _lsq_surface(
         ]
         degenerate[ill] = True
     return _assemble(st, used, sig, rot, angles, t, solved, free, degenerate, reasons,
-                     sigma, condition)  # fmt: skip
+                     sigma, condition, quat)  # fmt: skip
 
 
 def _assemble(
@@ -760,6 +652,7 @@ def _assemble(
     reasons: Obj,
     sigma: F64,
     condition: F64,
+    quat: F64 | None = None,
 ) -> PoseFit:
     bad = degenerate
     any_bad = bool(bad.any())
@@ -771,6 +664,8 @@ def _assemble(
         t = np.where(bad, np.nan, t)
         # ``rot`` is at the iterate, whose held angles are 0: the rotation of ``angles``.
         rot = np.where(bad, np.nan, rot)
+        if quat is not None:
+            quat = np.where(bad, np.nan, quat)
     fitted = np.einsum("ijn,jkn->ikn", rot, st.nt)
     fitted += t[:, None]
     residual = np.subtract(st.mt, fitted, out=fitted)
@@ -813,7 +708,7 @@ def _assemble(
         rotation=rot.transpose(2, 0, 1),
         translation=t.T,
         angles=angles.T,
-        quat_wxyz=_quat_planes(angles).T,
+        quat_wxyz=(_quat_planes(angles) if quat is None else quat).T,
         sigma=np.where(bad[:, None], np.nan, sigma.T) if any_bad else sigma.T,
         degenerate=bad.copy(),
         reason=tuple(np.where(bad, reasons, "").tolist()) if any_bad else ("",) * bad.size,

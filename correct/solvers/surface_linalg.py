@@ -13,6 +13,10 @@ import numpy as np
 
 from correct.solvers.fit import F64, Bool, rot_from_trig, trig
 
+# Rotations in the order they are kept (the contract holds B first, then A, then C).
+KEEP_ROTATIONS = (1, 0, 2)
+POWER_STEPS = 4
+
 
 def mm(a: F64, b: F64) -> F64:
     """``a @ b`` of ``(3, 3, n)`` planes (``a`` may have any number of rows)."""
@@ -30,18 +34,54 @@ def mm_t(a: F64, b: F64) -> F64:
     return out
 
 
+def small_trig(angles: F64) -> tuple[F64, F64, F64, F64, F64, F64]:
+    """:func:`~correct.solvers.fit.trig` (``cos A, sin A, cos C, sin C, cos B, sin B``);
+    when every angle is below 1 rad the cosines are ``√(1 - sin²)`` (within an ulp of
+    ``cos``, a third of the price)."""
+    if not float(np.max(np.abs(angles), initial=0.0)) < 1.0:  # NaN too
+        return trig(angles)
+    s = np.sin(angles)
+    c = np.sqrt(1.0 - s * s)
+    return c[0], s[0], c[1], s[1], c[2], s[2]
+
+
+def quat_from_trig(tr: tuple[F64, F64, F64, F64, F64, F64]) -> F64 | None:
+    """:func:`~correct.solvers.fit._quat_planes` from :func:`small_trig`'s sines and
+    cosines (half angles ``cos = √((1 + cos θ) / 2)``, ``sin = sin θ / (2 cos)``), None
+    unless every cosine is above 1/2 (the half-angle cosine then well away from 0)."""
+    ca, sa, cc, sc, cb, sb = tr
+    if not bool(np.all((ca > 0.5) & (cc > 0.5) & (cb > 0.5))):
+        return None
+    half = []
+    for c, s in ((ca, sa), (cc, sc), (cb, sb)):
+        ch = np.sqrt(0.5 + 0.5 * c)
+        half.append((ch, s / (ch + ch)))
+    (ca, sa), (cc, sc), (cb, sb) = half
+    w1, x1, y1, z1 = cc * ca, cc * sa, sc * sa, sc * ca
+    q = np.stack([w1 * cb - y1 * sb, x1 * cb - z1 * sb, w1 * sb + y1 * cb, x1 * sb + z1 * cb])
+    out: F64 = np.where(q[0] < 0.0, -q, q)
+    return out
+
+
 def rot_axes(angles: F64) -> tuple[F64, F64]:
     """``R = Rz(C) · Rx(A) · Ry(B)`` ``(3, 3, n)`` and the body axes ``F`` ``(3, 3, n)``
     (row ``a``: ``f_a`` with ``∂R/∂θ_a = R [f_a]×``) of ``(3, n)`` angles ``(A, C, B)``;
     the numbers of :func:`~correct.solvers.fit._rot_planes` and
     :func:`~correct.solvers.uncertainty._body_axes`, sharing their sines and cosines."""
-    ca, sa, cc, sc, cb, sb = trig(angles)
+    r, f, _ = rot_axes_trig(angles)
+    return r, f
+
+
+def rot_axes_trig(angles: F64) -> tuple[F64, F64, tuple[F64, F64, F64, F64, F64, F64]]:
+    """:func:`rot_axes` and the sines and cosines (:func:`small_trig`) they came from."""
+    tr = small_trig(angles)
+    ca, sa, cc, sc, cb, sb = tr
     r = rot_from_trig(ca, sa, cc, sc, cb, sb)
     f = np.zeros((3, 3, angles.shape[1]))
     f[0, 0], f[0, 2] = cb, sb
     f[1, 0], f[1, 1], f[1, 2] = -ca * sb, sa, ca * cb
     f[2, 1] = 1.0
-    return r, f
+    return r, f, tr
 
 
 def centring(rot: F64, axes: F64, centre: F64, solved: Bool) -> F64:
@@ -60,56 +100,6 @@ def centring(rot: F64, axes: F64, centre: F64, solved: Bool) -> F64:
     k = mm_t(rot, cross)
     out: F64 = np.where(solved[3:, None, :] & solved[None, :3, :], k, 0.0)
     return out
-
-
-def _lower(m: F64) -> None:
-    """Mirror the lower triangle of ``(3, 3, n)`` planes onto the upper (in place)."""
-    m[0, 1], m[0, 2], m[1, 2] = m[1, 0], m[2, 0], m[2, 1]
-
-
-def congruent(h: F64, k: F64, scale: F64) -> F64:
-    """``Tᵀ h T`` with ``T = [[I, 0], [-K, I]]`` (:func:`centring`), then scaled:
-    ``s_i s_j (·)_ij``."""
-    h_aa, h_at, h_ta, h_tt = h[:3, :3], h[:3, 3:], h[3:, :3], h[3:, 3:]
-    htk = mm(h_tt, k)  # (H_tt K)[j, a]
-    out = h.copy()
-    v = h_aa.copy()
-    for j in range(3):
-        v -= (
-            k[j][:, None] * h_ta[j][None]
-            + h_at[:, j][:, None] * k[j][None]
-            - (k[j][:, None] * htk[j][None])
-        )
-    _lower(v)
-    out[:3, :3] = v
-    at = h_at - htk.transpose(1, 0, 2)
-    out[:3, 3:] = at
-    out[3:, :3] = at.transpose(1, 0, 2)
-    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
-    return scaled
-
-
-def congruent_inverse(h: F64, k: F64, scale: F64) -> F64:
-    """``T h Tᵀ`` with ``T = [[I, 0], [K, I]]`` (the inverse of :func:`congruent`'s,
-    ``K`` as :func:`centring` gives it), then scaled: ``s_i s_j (·)_ij``."""
-    k = -k
-    h_aa, h_at, h_ta, h_tt = h[:3, :3], h[:3, 3:], h[3:, :3], h[3:, 3:]
-    kh = mm(k, h_aa)  # (K H_θθ)[j, b]
-    out = h.copy()
-    ta = h_ta - kh
-    out[3:, :3] = ta
-    out[:3, 3:] = ta.transpose(1, 0, 2)
-    v = h_tt.copy()
-    for a in range(3):
-        v -= (
-            k[:, a][:, None] * h_at[a][None]
-            + h_ta[:, a][:, None] * k[:, a][None]
-            - (kh[:, a][:, None] * k[:, a][None])
-        )
-    _lower(v)
-    out[3:, 3:] = v
-    scaled: F64 = out * scale[:, None, :] * scale[None, :, :]
-    return scaled
 
 
 def factor(a: F64, rtol: float = 1e-13) -> tuple[F64, Bool]:
@@ -202,9 +192,10 @@ def inverse(low: F64) -> F64:
 
 
 def congruent_fast(h: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
-    """:func:`congruent` with the scaling per block (``s`` is ``s_rot`` for the angles and
-    ``s_t`` for the translations, as :func:`~correct.solvers.surface._scales` has it):
-    ``Tᵀ h T`` by four stacked 3×3 products, written scaled into one ``(6, 6, n)``."""
+    """``Tᵀ h T`` with ``T = [[I, 0], [-K, I]]`` (:func:`centring`), then scaled per block
+    (``s_i s_j (·)_ij``, ``s`` is ``s_rot`` for the angles and ``s_t`` for the translations,
+    as :func:`~correct.solvers.surface._scales` has it): four stacked 3×3 products, written
+    scaled into one ``(6, 6, n)``."""
     h_aa, h_ta, h_tt = h[:3, :3], h[3:, :3], h[3:, 3:]
     kt = k.transpose(1, 0, 2)
     htk = mm(h_tt, k)  # (H_tt K)[j, a]
@@ -228,8 +219,8 @@ def congruent_fast(h: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
 
 
 def congruent_inverse_fast(c: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
-    """:func:`congruent_inverse` with the scaling per block (``s_rot``, ``s_t`` the
-    reciprocals of :func:`congruent_fast`'s): ``T c Tᵀ``, ``T = [[I, 0], [K, I]]``."""
+    """``T c Tᵀ`` with ``T = [[I, 0], [K, I]]`` (the inverse of :func:`congruent_fast`'s),
+    then scaled per block (``s_rot``, ``s_t`` the reciprocals of :func:`congruent_fast`'s)."""
     c_aa, c_at, c_ta, c_tt = c[:3, :3], c[:3, 3:], c[3:, :3], c[3:, 3:]
     kc = mm(k, c_aa)  # (K C_θθ)[j, b]
     y = mm(k, c_at)  # K C_θt; C_tθ Kᵀ is its transpose
@@ -249,3 +240,64 @@ def congruent_inverse_fast(c: F64, k: F64, s_rot: F64, s_t: F64) -> F64:
             np.multiply(v[a, b], ss, out=out[3 + a, 3 + b])
             out[3 + b, 3 + a] = out[3 + a, 3 + b]
     return out
+
+
+def eliminate(s: F64, j: int, take: Bool, rest: list[int]) -> None:
+    """One Schur-complement step on column ``j`` where ``take``, over the entries
+    ``rest`` still to be decided (in place)."""
+    if not take.any():
+        return
+    f = np.where(take, 1.0 / np.where(take, s[j, j], 1.0), 0.0)
+    for a in rest:
+        sa = s[a, j] * f
+        for b in rest:
+            if b <= a:
+                s[a, b] -= sa * s[j, b]
+                s[b, a] = s[a, b]
+
+
+def identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
+    """``(6, n)`` the parameters the features determine, among ``candidates`` (module
+    :mod:`~correct.solvers.surface` docstring: translations first, pivoting, then
+    ``C, A, B``)."""
+    s = hs.copy()
+    chosen = np.zeros_like(candidates)
+    for _ in range(3):
+        diag = np.where(candidates[3:] & ~chosen[3:], np.einsum("iin->in", s[3:, 3:]), -np.inf)
+        best = np.argmax(diag, axis=0)
+        take = np.max(diag, axis=0) > rank_tol
+        if not take.any():
+            break
+        pivot = (best + 3)[None, None, :]
+        chosen[3:] |= take & (best == np.arange(3)[:, None])
+        # One Schur-complement step on each part's pivot column (none where not taken):
+        # s_ab -= (s_aj / s_jj) s_jb, the order of :func:`eliminate`'s operations.
+        col = np.take_along_axis(s, pivot, axis=1)[:, 0, :]  # s[:, j]
+        piv = np.take_along_axis(col, pivot[0], axis=0)[0]
+        f = np.where(take, 1.0 / np.where(take, piv, 1.0), 0.0)
+        s -= (col * f)[:, None, :] * col[None, :, :]
+    order = list(KEEP_ROTATIONS)
+    for pos, j in enumerate(order):
+        take = candidates[j] & (s[j, j] > rank_tol)
+        chosen[j] = take
+        eliminate(s, j, take, order[pos + 1 :])
+    return chosen
+
+
+def largest_eigenvalue(h: F64, keep: Bool) -> F64:
+    """Power iteration for the largest eigenvalue of ``h`` on the ``keep`` coordinates."""
+    # Start from the column of the largest diagonal entry (its eigenvector's direction
+    # dominates there), a few steps then suffice.
+    every = bool(keep.all())
+    diag = np.einsum("iin->in", h)
+    col = np.argmax(diag if every else np.where(keep, diag, -np.inf), axis=0)
+    v = np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :]
+    if not every:
+        v = np.where(keep, v, 0.0)
+    for _ in range(POWER_STEPS):
+        hv = np.einsum("ijn,jn->in", h, v)
+        lam = np.sqrt(np.einsum("in,in->n", hv, hv))
+        lam[~(lam > 0.0)] = 1.0
+        v = np.divide(hv, lam, out=hv)
+    hv = np.einsum("ijn,jn->in", h, v)
+    return np.asarray(np.einsum("in,in->n", v, hv))
