@@ -248,6 +248,8 @@ def main() -> int:
             files[enc] = root / f"tcp-{enc}.mcap"
             writer(files[enc], n)
         posetrail(next(iter(files.values())))  # warm-up: imports, first-call costs
+        if "json" in files and next(iter(files)) != "json":  # and numba's compiled kernel
+            posetrail(files["json"])
         for enc, path in files.items():
             mine, s_mine = _rate(lambda p=path: posetrail(p), n)
             if enc == "ros2":

@@ -18,10 +18,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.json as pj
 
+from . import jsonspans
 from . import jsontemplate as jt
 from .columnar import I64, NS, Mask, Part, Piece, arrow, tcp_part
 from .schema import Role
 
+_Scan = Callable[[np.ndarray, I64, I64, jt.Template], tuple[Mask, I64, I64, pa.Array, np.ndarray]]
 _SMALLEST = 1  # halve a rejected run down to the single messages the reader rejects
 _TS = pa.struct([("sec", pa.int64()), ("nsec", pa.int64())])
 _POSE = pa.struct(
@@ -48,7 +50,7 @@ def _ndjson(buf: np.ndarray, starts: I64, lengths: I64) -> bytes:
         off = np.zeros(gap_len.size, dtype=np.int64)
         np.cumsum(gap_len[:-1], out=off[1:])
         out[np.arange(total, dtype=np.int64) + np.repeat(gap_from - off, gap_len)] = 32
-    out[np.maximum(starts - 1, 0)] = 10
+    out[starts[starts > 0] - 1] = 10  # (a payload at 0 keeps its first byte)
     if starts.size and starts[0] == 0:
         out = np.concatenate([[np.uint8(10)], out])
     return out.tobytes()
@@ -89,13 +91,35 @@ def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -
     out.append((which, table))
 
 
-def _template_of(piece: Piece) -> jt.Template | None:
-    """The byte shape of the piece's first payloads (the first that has one of three)."""
+_recent: list[jt.Template] = []  # the templates of the last pieces, latest first
+
+
+def _scanner() -> _Scan:
+    """The compiled kernel's scan, or the numpy one without numba."""
+    return jsonspans.scan if jsonspans.kernel() is not None else jt.scan
+
+
+def _template_of(piece: Piece, scan: _Scan | None = None) -> jt.Template | None:
+    """The byte shape of the piece's first payloads: one of the last pieces' when the
+    first payload is regular by it (a tokenizer pass saved per piece), else the first
+    of three payloads that has one."""
     buf, starts, lengths, _ = piece
+    if starts.size == 0:
+        return None
+    scan = scan or _scanner()
+    for last in list(_recent):
+        if (
+            jsonspans.fits(buf, int(starts[0]), int(lengths[0]), last)
+            if scan is jsonspans.scan
+            else scan(buf, starts[:1], lengths[:1], last)[0][0]
+        ):
+            return last
     for i in range(min(3, starts.size)):
         s, k = int(starts[i]), int(lengths[i])
         tpl = jt.template(buf[s : s + k].tobytes())
         if tpl is not None:
+            _recent.insert(0, tpl)
+            del _recent[4:]
             return tpl
     return None
 
@@ -105,11 +129,12 @@ def _json_tcp(piece: Piece, topic: str) -> Part:
     key orders, white space, extra keys) by Arrow's JSON reader."""
     buf, starts, lengths, log_times = piece
     n = starts.size
-    tpl = _template_of(piece)
+    scan = _scanner()
+    tpl = _template_of(piece, scan)
     if tpl is None:
         ok, stamp, frames, v = _arrow_tcp(piece)
         return tcp_part(n, ok, stamp, frames, v, log_times[ok], topic)
-    regular, sec, nsec, frames, v = jt.scan(buf, starts, lengths, tpl)
+    regular, sec, nsec, frames, v = scan(buf, starts, lengths, tpl)
     stamp = sec * NS + nsec
     rest = np.flatnonzero(~regular)
     if rest.size:
@@ -153,6 +178,11 @@ def _arrow_tcp(piece: Piece) -> tuple[Mask, I64, pa.Array, np.ndarray]:
     for c in cols:
         if c.null_count:
             valid &= c.is_valid().to_numpy(zero_copy_only=False)
+    # A value that is not finite may be text Python's ``json`` refuses and Arrow's reader
+    # takes (``-NaN``, ``Inf``; an integer past DBL_MAX, as inf): the per-message decoder
+    # says which (such a message is lost anyway).
+    for c in cols[2:9]:
+        valid &= np.isfinite(c.fill_null(0.0).to_numpy(zero_copy_only=False))
     ok[which[~valid]] = False
     keep = np.flatnonzero(valid)
     order = np.argsort(which[keep], kind="stable")

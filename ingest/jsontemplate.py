@@ -20,6 +20,7 @@ control byte is not regular. Whatever is not regular is left to the caller.
 from __future__ import annotations
 
 import functools
+import json
 import re
 from typing import NamedTuple
 
@@ -43,9 +44,9 @@ LEAVES = (
     ("pose", "orientation", "z"),
     ("pose", "orientation", "w"),
 )
-_INTS = (0, 1)
-_FRAME = 2
-_FLOATS = (3, 4, 5, 6, 7, 8, 9)
+INTS = _INTS = (0, 1)  # leaves that are integers, the frame id, the floats
+FRAME = _FRAME = 2
+FLOATS = _FLOATS = (3, 4, 5, 6, 7, 8, 9)
 _CONTAINERS = {(), ("timestamp",), ("pose",), ("pose", "position"), ("pose", "orientation")}
 
 _TOKEN = re.compile(
@@ -73,7 +74,9 @@ class Template(NamedTuple):
 
 def template(payload: bytes) -> Template | None:
     """The template of one payload, or None when it is not exactly a PoseInFrame with
-    the ten leaves (an extra key, an array, a missing field: no template)."""
+    the ten leaves (an extra key, an array, a missing field: no template) or not JSON
+    (``json.loads`` refuses it). A payload with the template's literals and other values
+    of the same kinds is JSON of the same shape too."""
     pos, key = 0, None
     stack: list[tuple[str, ...]] = []
     path: tuple[str, ...] = ()
@@ -128,6 +131,10 @@ def template(payload: bytes) -> Template | None:
         else:
             return None
     if stack or len(spans) != len(LEAVES):
+        return None
+    try:  # the tokenizer takes a missing colon or comma: the payload must be JSON itself
+        json.loads(payload)
+    except ValueError:
         return None
     order = sorted(spans, key=lambda i: spans[i][0])
     lits: list[bytes] = []
@@ -221,7 +228,7 @@ def _literals(tpl: Template, k: int, kind: pa.DataType) -> pa.Array:
     return out if kind == out.type else out.cast(kind)
 
 
-def _cast(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
+def cast_numbers(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
     """``arr`` cast to ``kind``; elements Arrow rejects are found by halving, marked
     False in ``ok`` and given 0."""
     dtype = np.int64 if pa.types.is_integer(kind) else np.float64
@@ -236,7 +243,9 @@ def _cast(arr: pa.Array, kind: pa.DataType, ok: Mask) -> np.ndarray:
         ok[0] = False
         return np.zeros(1, dtype=dtype)
     h = n // 2
-    return np.concatenate([_cast(arr.slice(0, h), kind, ok[:h]), _cast(arr.slice(h), kind, ok[h:])])
+    return np.concatenate(
+        [cast_numbers(arr.slice(0, h), kind, ok[:h]), cast_numbers(arr.slice(h), kind, ok[h:])]
+    )
 
 
 def _special(buf: U8, starts: I64, widths: I64) -> Mask:
@@ -308,7 +317,8 @@ def _dot_e(buf: U8) -> I64:
     return hits
 
 
-def _none() -> tuple[I64, I64, pa.Array, npt.NDArray[np.float64]]:
+def empty_result() -> tuple[I64, I64, pa.Array, npt.NDArray[np.float64]]:
+    """No sec, nsec, frame ids or values."""
     e = np.empty(0, dtype=np.int64)
     return e, e, pa.array([], pa.string()), np.empty((0, 7))
 
@@ -356,7 +366,7 @@ def scan(
         )
     k = idx.size
     if k == 0:
-        return regular, *_none()
+        return regular, *empty_result()
     data = pa.py_buffer(buf)
     segs = _segments(lstart, vstart, e0)
     # Every literal byte for byte (Arrow compares the literal segments with the
@@ -394,8 +404,8 @@ def scan(
     good[named[~fine]] = False
     # The numbers of the good ones, cast where they lie in the chunk buffer.
     ok = np.ones(_SEGS * k, dtype=bool)
-    ints = _cast(_view(data, segs, k, good[:, None] & plan.int_valid), pa.int64(), ok)
-    floats = _cast(_view(data, segs, k, good[:, None] & plan.float_valid), pa.float64(), ok)
+    ints = cast_numbers(_view(data, segs, k, good[:, None] & plan.int_valid), pa.int64(), ok)
+    floats = cast_numbers(_view(data, segs, k, good[:, None] & plan.float_valid), pa.float64(), ok)
     if not ok.all():
         good &= ok.reshape(k, _SEGS).all(axis=1)
     sel = np.flatnonzero(good)

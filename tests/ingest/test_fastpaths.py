@@ -180,7 +180,9 @@ def test_json_shapes(tmp_path: Path) -> None:
     path = tmp_path / "tcp.json.mcap"
     _json_log(path, payloads)
     slow = _compare(path)[TOPIC]
-    assert slow == 3  # 20 (missing w), 22 (float seconds), 23; NaN (21) is read in bulk
+    # 20 (missing w), 22 (float seconds), 23, and 21 (NaN: Arrow's reader also takes
+    # -NaN and Inf, which json refuses, so a non-finite value is read one by one)
+    assert slow == 4
     assert read_log(path).report.messages_lost == 4
 
 

@@ -1,0 +1,430 @@
+"""JSON TCP poses in a template's byte shape, walked byte by byte by a compiled kernel.
+
+The same acceptance as :func:`ingest.jsontemplate.scan` (a payload is *regular* when it
+is, byte for byte, the template's literals with a value between each two), found in one
+pass over each payload instead of numpy passes over the whole chunk: the kernel compares
+each literal, then reads the value after it by JSON's grammar (a number: an optional
+minus, ``0`` or a digit 1–9 and digits, an optional fraction and exponent, each with at
+least one digit, and for the seven floats also ``NaN``, ``Infinity``, ``-Infinity`` as
+Python's ``json`` reads them; the two integers without fraction or exponent; the frame
+id: bytes up to the closing quote, no escape, no control byte), and the payload must
+end where the last literal does. Numbers are then parsed by Arrow where they lie (one
+string array over the chunk buffer, 20 segments a message: each value, then the bytes
+up to the next; correctly rounded, as Python's ``float``; an integer ``-0`` is 0, not
+-0.0), frame ids checked as UTF-8. Whatever is not regular is left to the caller.
+
+The kernel is compiled with numba (cached on disk); without numba, :func:`kernel` is
+None and the caller uses the numpy scan. (Splitting a piece across two threads, the
+kernel releasing the GIL, was measured slower on the shared 2-core machine: the part
+that waits for a core holds up the piece.)
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from typing import NamedTuple, cast
+
+import numpy as np
+import numpy.typing as npt
+import pyarrow as pa
+
+from . import jsontemplate as jt
+from .columnar import F64, I64, U8, Mask, arrow
+
+_INT, _FLOAT, _STR = 0, 1, 2
+_NV = len(jt.LEAVES)
+_SEGS = 2 * _NV  # a message's segments: value 0, bytes to value 1, …, value 9, bytes on
+
+Kernel = Callable[..., int]
+
+
+def _spans(
+    buf: U8,
+    buf64: npt.NDArray[np.uint64],
+    starts: I64,
+    lengths: I64,
+    first: int,
+    stop: int,
+    lits: U8,
+    lits64: npt.NDArray[np.uint64],
+    lit_off: I64,
+    kinds: I64,
+    column: I64,
+    pow10: F64,
+    vstart: I64,
+    width: I64,
+    ok: Mask,
+    slow: Mask,
+    ints: I64,
+    floats: F64,
+) -> int:
+    """For each payload ``first`` to ``stop``: whether it is regular (``ok``), where each
+    value starts and how wide it is (``vstart``, ``width``: (n, 10), byte order), and the
+    numbers' values (``ints`` (n, 2), ``floats`` (7, n); ``column``: each value's row
+    there) where they are exact here; the others are marked in ``slow`` (n, 10), for
+    Arrow to parse. Returns how many those are. A float written as an integer of more
+    than 308 digits is not regular: ``json`` reads it as an ``int``, which ``float`` may
+    refuse (OverflowError) and ``int`` may refuse to read (``sys.get_int_max_str_digits``,
+    640 at least), where Arrow would give inf.
+
+    Exact here: an integer of up to 18 digits; a float whose digits (leading zeros
+    dropped) make an integer M < 2**53 and whose power of ten E has ``|E| <= 22``, M and
+    10**|E| are then exact doubles and one multiplication or division rounds once, as
+    Python's correctly rounded ``float`` (Clinger's fast path). An integer ``-0`` is 0 and
+    +0.0, as ``json`` reads it.
+
+    ``buf64`` and ``lits64`` are the 8-byte words at every byte offset of ``buf`` and
+    ``lits`` (:func:`_words`). Plain Python (the kernel's source, compiled by
+    :func:`kernel`); every read is inside the payload."""
+    n_slow = 0
+    nv = kinds.size
+    for i in range(first, stop):
+        p = starts[i]
+        e = p + lengths[i]
+        good = True
+        for j in range(nv + 1):
+            a = lit_off[j]
+            n = lit_off[j + 1] - a
+            if p + n > e:
+                good = False
+                break
+            t = 0
+            while t + 8 <= n:  # 8 bytes at a time (``buf64``, ``lits64``: words at every byte)
+                if buf64[p + t] != lits64[a + t]:
+                    good = False
+                    break
+                t += 8
+            while good and t < n:
+                if buf[p + t] != lits[a + t]:
+                    good = False
+                t += 1
+            if not good:
+                break
+            p += n
+            if j == nv:
+                break
+            q = p
+            kind = kinds[j]
+            slow[i, j] = False
+            if kind == _STR:
+                while q < e and buf[q] != 34:  # '"'
+                    if buf[q] < 32 or buf[q] == 92:  # a control byte, '\\'
+                        good = False
+                        break
+                    q += 1
+                if not good:
+                    break
+                vstart[i, j] = p
+                width[i, j] = q - p
+                p = q
+                continue
+            neg = q < e and buf[q] == 45  # '-'
+            if neg:
+                q += 1
+            m = 0  # the significant digits, while there are at most 18
+            nd = 0
+            exp10 = 0
+            special = False
+            if q < e and buf[q] == 48:  # '0'
+                q += 1
+            elif q < e and 49 <= buf[q] <= 57:
+                while q < e and 48 <= buf[q] <= 57:
+                    if nd < 19:
+                        m = 10 * m + (int(buf[q]) - 48)
+                    nd += 1
+                    q += 1
+            elif (  # 'NaN' (not '-NaN'), 'Infinity', '-Infinity': floats only, by Arrow
+                kind == _FLOAT
+                and not neg
+                and q + 3 <= e
+                and buf[q] == 78
+                and buf[q + 1] == 97
+                and buf[q + 2] == 78
+            ):
+                q += 3
+                special = True
+            elif (
+                kind == _FLOAT
+                and q + 8 <= e
+                and buf[q] == 73
+                and buf[q + 1] == 110
+                and buf[q + 2] == 102
+                and buf[q + 3] == 105
+                and buf[q + 4] == 110
+                and buf[q + 5] == 105
+                and buf[q + 6] == 116
+                and buf[q + 7] == 121
+            ):
+                q += 8
+                special = True
+            else:
+                good = False
+                break
+            integer = True
+            if not special and q < e and buf[q] == 46:  # '.'
+                q += 1
+                if not (q < e and 48 <= buf[q] <= 57):
+                    good = False
+                    break
+                while q < e and 48 <= buf[q] <= 57:
+                    d = int(buf[q]) - 48
+                    if nd or d:  # leading zeros are not significant
+                        if nd < 19:
+                            m = 10 * m + d
+                        nd += 1
+                    if nd < 19:
+                        exp10 -= 1
+                    q += 1
+                integer = False
+            if not special and q < e and (buf[q] == 101 or buf[q] == 69):  # 'e', 'E'
+                q += 1
+                eneg = q < e and buf[q] == 45
+                if q < e and (buf[q] == 43 or buf[q] == 45):
+                    q += 1
+                if not (q < e and 48 <= buf[q] <= 57):
+                    good = False
+                    break
+                x = 0
+                while q < e and 48 <= buf[q] <= 57:
+                    if x < 100000:
+                        x = 10 * x + (int(buf[q]) - 48)
+                    q += 1
+                exp10 += -x if eneg else x
+                integer = False
+            if kind == _INT and not integer:
+                good = False
+                break
+            if kind == _FLOAT and integer and nd > 308:
+                good = False
+                break
+            c = column[j]
+            if kind == _INT:
+                if nd <= 18:
+                    ints[i, c] = -m if neg else m
+                else:
+                    slow[i, j] = True
+                    n_slow += 1
+            elif not special and nd <= 18 and m <= 9007199254740992 and -22 <= exp10 <= 22:
+                v = float(m)
+                v = v * pow10[exp10] if exp10 >= 0 else v / pow10[-exp10]
+                floats[c, i] = -v if neg and not (integer and m == 0) else v
+            else:
+                slow[i, j] = True
+                n_slow += 1
+            vstart[i, j] = p
+            width[i, j] = q - p
+            p = q
+        ok[i] = good and p == e
+    return n_slow
+
+
+@functools.cache
+def kernel() -> Kernel | None:
+    """:func:`_spans` compiled (cached on disk next to this module), or None without
+    numba."""
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency; a platform without it
+        return None
+    return cast(Kernel, numba.njit(nogil=True, cache=True, boundscheck=False)(_spans))
+
+
+def _words(buf: U8) -> npt.NDArray[np.uint64]:
+    """The 8-byte little-endian word at every byte offset (an unaligned view; empty for
+    fewer than 8 bytes)."""
+    return np.ndarray(shape=(max(buf.size - 7, 0),), dtype="<u8", buffer=buf, strides=(1,))
+
+
+_POW10 = np.asarray([10.0**k for k in range(23)], dtype=np.float64)  # exact doubles
+
+
+class _Spans(NamedTuple):
+    """The kernel's outputs (see :func:`_spans`)."""
+
+    vstart: I64
+    width: I64
+    ok: Mask
+    slow: Mask
+    ints: I64
+    floats: F64  # (7, n)
+    n_slow: int
+
+
+class _Shape:
+    """A template as the kernel's arrays (kept per template)."""
+
+    def __init__(self, tpl: jt.Template) -> None:
+        self.lits = np.frombuffer(b"".join(tpl.lits), dtype=np.uint8)
+        self.lits64 = _words(self.lits)
+        self.lit_off = np.zeros(len(tpl.lits) + 1, dtype=np.int64)
+        np.cumsum([len(x) for x in tpl.lits], out=self.lit_off[1:])
+        kind = dict.fromkeys(jt.INTS, _INT) | dict.fromkeys(jt.FLOATS, _FLOAT) | {jt.FRAME: _STR}
+        self.kinds = np.asarray([kind[leaf] for leaf in tpl.leaf], dtype=np.int64)
+        col = {i: c for c, i in enumerate(jt.INTS)} | {i: c for c, i in enumerate(jt.FLOATS)}
+        self.column = np.asarray([col.get(leaf, 0) for leaf in tpl.leaf], dtype=np.int64)
+        slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
+        self.int_slots = np.asarray([slot[i] for i in jt.INTS], dtype=np.int64)
+        self.float_slots = np.asarray([slot[i] for i in jt.FLOATS], dtype=np.int64)
+        self.frame_seg = 2 * slot[jt.FRAME]
+
+
+@functools.lru_cache(maxsize=64)
+def _shape(tpl: jt.Template) -> _Shape:
+    return _Shape(tpl)
+
+
+def _run(run: Kernel, buf: U8, starts: I64, lengths: I64, shape: _Shape) -> _Spans:
+    """The kernel over the piece. Every array it gets has one layout, whatever the
+    caller's (one compiled specialisation)."""
+    n = starts.size
+    out = _Spans(
+        np.empty((n, _NV), dtype=np.int64),
+        np.empty((n, _NV), dtype=np.int64),
+        np.empty(n, dtype=bool),
+        np.empty((n, _NV), dtype=bool),
+        np.empty((n, len(jt.INTS)), dtype=np.int64),
+        np.empty((len(jt.FLOATS), n), dtype=np.float64),
+        0,
+    )
+    view = buf.view()
+    view.flags.writeable = False
+    n_slow = run(
+        view,
+        _words(view),
+        np.ascontiguousarray(starts, dtype=np.int64),
+        np.ascontiguousarray(lengths, dtype=np.int64),
+        0,
+        n,
+        shape.lits,
+        shape.lits64,
+        shape.lit_off,
+        shape.kinds,
+        shape.column,
+        _POW10,
+        *out[:6],
+    )
+    return out._replace(n_slow=n_slow)
+
+
+def fits(buf: U8, start: int, length: int, tpl: jt.Template) -> bool:
+    """Whether the payload ``buf[start : start + length]`` is regular by the template (its
+    layout: the numbers are not parsed further)."""
+    run = kernel()
+    if run is None or start < 0 or length < 0 or start + length > buf.size:
+        return False
+    got = _run(run, buf, np.array([start]), np.array([length]), _shape(tpl))
+    return bool(got.ok[0])
+
+
+def _one_frame(buf: U8, fs: I64, fw: I64) -> pa.Array | None:
+    """The frame ids as one string repeated, when they are all the same (the usual: one
+    writer, one frame), else None. Compared 8 bytes at a time, by the words that end
+    where each frame id ends, 8, 16 … bytes on (a frame id starts 13 bytes or more into
+    its payload: ``{"frame_id":"``, so none of them begins before the buffer)."""
+    width = int(fw[0])
+    if not (fw == width).all() or width > 64 or width * fs.size >= 2**31 or buf.size < 16:
+        return None
+    words = _words(buf)
+    end = fs + width
+    for back in range(8, width + 8, 8):
+        got = words[end - back]
+        if width < back:  # the last (first) word: only the frame's bytes
+            got >>= np.uint64(8 * (back - width))
+        if not (got == got[0]).all():
+            return None
+    first = buf[int(fs[0]) : int(fs[0]) + width].tobytes()
+    return pa.StringArray.from_buffers(
+        fs.size,
+        pa.py_buffer(np.arange(fs.size + 1, dtype=np.int32) * np.int32(width)),
+        pa.py_buffer(first * fs.size),
+    )
+
+
+def scan(
+    buf: U8, starts: I64, lengths: I64, tpl: jt.Template, run: Kernel | None = None
+) -> tuple[Mask, I64, I64, pa.Array, npt.NDArray[np.float64]]:
+    """:func:`ingest.jsontemplate.scan`'s result, by the kernel (``run``: another
+    implementation of :func:`_spans`, e.g. itself uncompiled; default: :func:`kernel`)."""
+    run = run or kernel()
+    if run is None:
+        raise RuntimeError("no compiled JSON span kernel (numba missing)")
+    n = starts.size
+    regular = np.zeros(n, dtype=bool)
+    if n == 0:
+        return regular, *jt.empty_result()
+    ends = starts + lengths
+    if starts.min() < 0 or lengths.min() < 0 or ends.max() > buf.size:
+        raise ValueError("payload spans outside the buffer")
+    shape = _shape(tpl)
+    got = _run(run, buf, starts, lengths, shape)
+    ok = got.ok
+    # In buffer order, apart: the segments of the casts never go back.
+    if n > 1:
+        ok[1:] &= starts[1:] >= np.maximum.accumulate(ends[:-1])
+    idx = np.flatnonzero(ok)
+    k = idx.size
+    if k == 0:
+        return regular, *jt.empty_result()
+    every = k == n
+    vs, w = (got.vstart, got.width) if every else (got.vstart[idx], got.width[idx])
+    end = int(vs[-1, -1] + w[-1, -1])
+    off = np.empty(_SEGS * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
+    grid = off[:-1].reshape(k, _NV, 2)
+    grid[:, :, 0] = vs
+    grid[:, :, 1] = vs + w
+    off[-1] = end
+    segs = (pa.large_string() if end >= 2**31 else pa.string(), pa.py_buffer(off))
+    data = pa.py_buffer(buf)
+
+    def view(valid: Mask | None) -> pa.Array:
+        bits = None if valid is None else pa.py_buffer(np.packbits(valid, bitorder="little"))
+        return pa.Array.from_buffers(segs[0], _SEGS * k, [bits, segs[1], data])
+
+    good = np.ones(k, dtype=bool)
+    frames = _one_frame(buf, vs[:, shape.frame_seg // 2], w[:, shape.frame_seg // 2])
+    if frames is None:
+        frames = view(None).take(arrow(np.arange(k) * _SEGS + shape.frame_seg))
+    try:
+        frames.validate(full=True)
+    except pa.ArrowInvalid:  # invalid UTF-8: the frames Python's decoder rejects
+        for r, f in enumerate(frames.cast(pa.binary()).to_pylist()):
+            try:
+                f.decode("utf-8")
+            except UnicodeDecodeError:
+                good[r] = False
+        frames = frames.cast(pa.binary()).filter(arrow(good)).cast(pa.string())
+        named = np.flatnonzero(good)
+    else:
+        named = np.arange(k)
+    ints, floats = (got.ints, got.floats.T) if every else (got.ints[idx], got.floats.T[idx])
+    if got.n_slow:  # the numbers the kernel left, parsed by Arrow where they lie
+        slow = (got.slow if every else got.slow[idx]) & good[:, None]
+        cast_ok = np.ones(_SEGS * k, dtype=bool)
+        for kind, cols, into in (
+            (pa.int64(), shape.int_slots, ints),
+            (pa.float64(), shape.float_slots, floats),
+        ):
+            valid = np.zeros((k, _NV, 2), dtype=bool)
+            valid[:, cols, 0] = slow[:, cols]
+            if not valid.any():
+                continue
+            got_k = jt.cast_numbers(view(valid.ravel()), kind, cast_ok).reshape(k, _NV, 2)
+            rows, at = np.nonzero(slow[:, cols])
+            into[rows, shape.column[cols][at]] = got_k[rows, cols[at], 0]
+        if not cast_ok.all():
+            good &= cast_ok.reshape(k, _SEGS).all(axis=1)
+    sel = np.flatnonzero(good)
+    if sel.size < k:
+        ints, floats = ints[sel], floats[sel]
+    if sel.size < named.size:
+        frames = frames.filter(arrow(good[named]))
+    regular[idx[sel]] = True
+    # the floats (m, 7) in Fortran order: tcp_rows reads them by column
+    return (
+        regular,
+        np.ascontiguousarray(ints[:, 0]),
+        np.ascontiguousarray(ints[:, 1]),
+        frames,
+        np.asfortranarray(floats),
+    )
