@@ -9,12 +9,14 @@ killed mid-write) keeps everything before the cut and says where reading stopped
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import mmap
 import os
 import struct
 from collections import Counter
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -288,6 +290,12 @@ def _recover_partial_chunk(raw: RawLog, mm: mmap.mmap, pos: int, size: int) -> N
     raw.problems.append(f"recovered {n} complete message(s) from the partial chunk at byte {pos}")
 
 
+@functools.cache
+def _pool() -> ThreadPoolExecutor:
+    """The thread that decompresses the next chunk while the last one is decoded."""
+    return ThreadPoolExecutor(1, thread_name_prefix="decompress")
+
+
 def walk(path: Path, raw: RawLog) -> Iterator[int]:
     """Walk a file's records into ``raw``, yielding after each chunk its start time.
 
@@ -353,16 +361,19 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
                 pos = end
                 continue
             flush()
+            ahead = None
             if flushed is not None:
                 _release(mm, released, pos)
                 released = pos - pos % mmap.PAGESIZE
+                if op == fs.OP_CHUNK:  # decompressed (GIL released) while the last decodes
+                    ahead = _pool().submit(fs.decompress_chunk, mm, body, length)
                 yield flushed
                 flushed = None
             lost_reason = None
             if op == fs.OP_CHUNK:
                 try:
                     (chunk_start,) = struct.unpack_from("<Q", mm, body)
-                    chunk = fs.decompress_chunk(mm, body, length)
+                    chunk = ahead.result() if ahead else fs.decompress_chunk(mm, body, length)
                 except fs.ChunkError as exc:
                     raw.damaged = True
                     lost_reason = f"damaged chunk at byte {pos}: {exc}"
