@@ -12,6 +12,7 @@ rejects are found, and only those go through the per-message decoder.
 from __future__ import annotations
 
 import io
+import sys
 from collections.abc import Callable
 
 import numpy as np
@@ -94,8 +95,21 @@ def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -
 _recent: list[jt.Template] = []  # the templates of the last pieces, latest first
 
 
-def _scanner() -> _Scan:
-    """The compiled kernel's scan, or the numpy one without numba."""
+# JSON poses this process scans with numpy before it loads the compiled kernel: numba's
+# import and the cached kernel cost ~0.5-1 s once, ~0.6 µs a message saved after that,
+# so a small log never pays it and a large one (or a process that has numba) does.
+KERNEL_AFTER = 200_000
+_scanned = 0
+
+
+def _scanner(n: int = 0) -> _Scan:
+    """The compiled kernel's scan, or the numpy one (for the first ``KERNEL_AFTER``
+    messages of a process without numba loaded, and without numba at all); ``n``: the
+    messages about to be scanned."""
+    global _scanned  # noqa: PLW0603 - the process's count, only ever raised
+    if "numba" not in sys.modules and _scanned < KERNEL_AFTER:
+        _scanned += n
+        return jt.scan
     return jsonspans.scan if jsonspans.kernel() is not None else jt.scan
 
 
@@ -129,7 +143,7 @@ def _json_tcp(piece: Piece, topic: str) -> Part:
     key orders, white space, extra keys) by Arrow's JSON reader."""
     buf, starts, lengths, log_times = piece
     n = starts.size
-    scan = _scanner()
+    scan = _scanner(n)
     tpl = _template_of(piece, scan)
     if tpl is None:
         ok, stamp, frames, v = _arrow_tcp(piece)

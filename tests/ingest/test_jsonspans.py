@@ -286,7 +286,7 @@ def test_template_reused_only_when_it_fits() -> None:
     compact, spaced = _text(), _text(sep=" ")
     for first in (compact, spaced, compact):
         buf, starts, lengths = _piece([first, compact, spaced], random.Random(0))
-        tpl = jsonscan._template_of((buf, starts, lengths, starts))
+        tpl = jsonscan._template_of((buf, starts, lengths, starts), jsonspans.scan)
         assert tpl is not None
         assert tpl == jt.template(first)
 
@@ -310,6 +310,8 @@ def test_log_columnar_equals_per_message(
 
     if kernel == "numpy scan":
         monkeypatch.setattr(jsonspans, "kernel", lambda: None)
+    else:  # the kernel from the first message (not only past KERNEL_AFTER)
+        monkeypatch.setattr(jsonscan, "_scanned", jsonscan.KERNEL_AFTER)
     rng = random.Random(11)
     payloads = [_text(x=repr(rng.gauss(0, 1)), nsec=str(i)) for i in range(300)]
     payloads += [_text(x=x) for x in NUMBERS_OK + NUMBERS_BAD]
@@ -333,3 +335,13 @@ def test_arrow_reader_path_edges() -> None:
     ok, _, _, v = jsonscan._arrow_tcp((buf, starts, lengths, starts))
     assert ok.tolist() == [True, False, False, False]
     assert v[0, 0] == 1.5
+
+
+def test_kernel_loaded_only_past_a_count(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A process without numba loaded scans its first KERNEL_AFTER messages with numpy
+    (a small log never pays numba's import), then the kernel."""
+    monkeypatch.setattr(jsonscan, "_scanned", 0)
+    monkeypatch.delitem(sys.modules, "numba", raising=False)
+    assert jsonscan._scanner(jsonscan.KERNEL_AFTER - 1) is jt.scan
+    assert jsonscan._scanner(10) is jt.scan
+    assert jsonscan._scanner(10) is jsonspans.scan
