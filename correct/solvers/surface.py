@@ -115,6 +115,11 @@ _ITERATIONS = 30
 _CHUNK = 4096
 # Evaluations of the normal equations in :func:`_free_fit` before its chord step.
 _FREE_EVALS = 4
+# A relative step after which :func:`_free_fit` expects the next one near (_NEAR_ATOL):
+# Gauss-Newton's error squares each step (3-2-1 from the identity, ±1.5°, ±2 mm: 2.1 mm,
+# 0.16 mm, 1e-4 mm, 3e-13 mm; relative, at most 0.68, 0.13, ...). Only a guess of which
+# factor to compute: a step not near after it is taken in the parameters, as well.
+_LAST_ATOL = 0.3
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -359,30 +364,43 @@ def _free_fit(
             aug, low, singular, in_order = aug0, low0, sing0, True
             step = _to_step(back_substitute(low0, low0[-1])[_FROM_ORDER], None, None)
         evals = 1
+        params = False  # the last factor is the parameters' (it then serves the sigmas)
         while True:
             if singular.any():
                 step[:, singular] = 0.0
             x_new = x + step
             if evals >= _FREE_EVALS or _converged(step, x_new, _NEAR_ATOL).all():
                 break
+            # The next step expected near: the normal matrix turned to the parameters
+            # now (its factor then serves the chord step and the sigmas).
+            params = bool(_converged(step, x_new, _LAST_ATOL).all())
             x = x_new
             rot, axes = rot_axes(x[:3])
             aug = _augmented(st, rot, x[3:])
-            step, singular, low = _body_step(aug, rot, axes)
+            if params:
+                h = _to_params(aug, rot, axes)
+                low, singular = factor(h)
+                step = solve_factored(low, _gradient(aug, rot, axes))
+            else:
+                step, singular, low = _body_step(aug, rot, axes)
             in_order = False
             evals += 1
         # The chord step at x_new: its gradient, the last evaluation's factor.
-        rot_new, _ = rot_axes(x_new[:3])
-        g = _augmented(st, rot_new, x_new[3:], gradient_only=True)[6]
-        if in_order:
-            d = solve_factored(low[:6], g[_TO_ORDER])[_FROM_ORDER]
+        rot_new, axes_new = rot_axes(x_new[:3])
+        g = _augmented(st, rot_new, x_new[3:], gradient_only=True)
+        if params:
+            delta = solve_factored(low, _gradient(g, rot_new, axes_new))
+        elif in_order:
+            delta = _to_step(solve_factored(low[:6], g[6, _TO_ORDER])[_FROM_ORDER], rot, axes)
         else:
-            d = solve_factored(low[:6], g)
-        delta = _to_step(d, rot, axes)
+            delta = _to_step(solve_factored(low[:6], g[6]), rot, axes)
         x_fin = x_new + delta
         fail |= singular | ~_converged(delta, x_fin)
-    h = _to_params(aug, rot, axes)
-    low_h, sing_h = factor(h)
+    if params:
+        low_h, sing_h = low, singular
+    else:
+        h = _to_params(aug, rot, axes)
+        low_h, sing_h = factor(h)
     rot_f, axes_f, tr = rot_axes_trig(x_fin[:3])
     solved = np.ones((6, n), dtype=bool)
     fit = _finish(st, used, sig, h, low_h, sing_h, ~solved, solved, (True,) * 6,
@@ -678,8 +696,12 @@ def _assemble(
     else:
         residual = np.where(st.surf[None], dist[None] * rn, residual)
     fitted = st.mt - residual
-    size = np.sqrt(np.einsum("ikn,ikn->kn", residual, residual))
-    residual_mm = dist if st.all_surface else np.where(st.surf, dist, size)
+    if st.all_surface:  # |R n| = 1
+        size = np.abs(dist)
+        residual_mm = dist
+    else:
+        size = np.sqrt(np.einsum("ikn,ikn->kn", residual, residual))
+        residual_mm = np.where(st.surf, dist, size)
     used_t = used.T
     every = bool(used_t.all())
     count = used_t.sum(axis=0)

@@ -46,6 +46,7 @@ class _Stats:
     m2: F64  # (3, 3, n) Σ w p mᵀ over point features
     e_mat: F64  # (3, 3, n) E = Σ w u uᵀ: Σ w n nᵀ over surface points + Σ w I over points
     v: F64  # (6, k, n) rows √w c (scratch, per evaluation) and √w n of the surface points
+    pn: F64  # (k, n) p · √w n of the surface points
     known: Bool  # (n,) every used feature has a known sigma
     n_eq: F64  # (n,) equations used: 3 per point, 1 per surface point
 
@@ -56,13 +57,14 @@ def _plane_normals(raw: F64 | None, k: int, n: int) -> tuple[F64, Bool]:
     if raw is None:
         return np.zeros((3, k, n)), np.zeros((k, n), dtype=bool)
     x, y, z = raw
-    surf = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
-    if surf.all():
+    if bool(np.isfinite(raw).all()):
+        surf = np.ones((k, n), dtype=bool)
         length = np.sqrt(x * x + y * y + z * z)
         if np.any(~(length > _NORMAL_MIN)):
             raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
         out: F64 = raw / length
         return out, surf
+    surf = np.isfinite(x) & np.isfinite(y) & np.isfinite(z)
     xs, ys, zs = (np.where(surf, c, 0.0) for c in (x, y, z))
     length = np.sqrt(xs * xs + ys * ys + zs * zs)
     if np.any(surf & ~(length > _NORMAL_MIN)):
@@ -103,6 +105,7 @@ def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats
     v = np.empty((6, k, n))
     e_mat = np.einsum("ikn,jkn->ijn", ws * nnt, nnt)  # Σ w n nᵀ over surface points
     np.multiply(np.sqrt(ws), nnt, out=v[3:])  # √w n: √w c and √w r from it
+    pn = np.einsum("ikn,ikn->kn", nt, v[3:])
     wp = wpt.sum(axis=0)
     if any_point:  # else every point sum is 0
         for i in range(3):
@@ -137,6 +140,7 @@ def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats
         m2=m2,
         e_mat=e_mat,
         v=v,
+        pn=pn,
         known=known,
         n_eq=n_eq,
     )
@@ -170,10 +174,8 @@ def _augmented(st: _Stats, rot: F64 | None, t: F64, *, gradient_only: bool = Fal
         # With the weight's root in the normal: √w r and √w c = q × √w n, and the rows
         # (√w c, √w n) contracted with (√w c, √w r) give C, Dᵀ and the gradient.
         wn = st.v[3:]
-        e = q - st.nt
-        e *= wn
-        r = e[0] + e[1]
-        r += e[2]
+        r = np.einsum("ikn,ikn->kn", q, wn)
+        r -= st.pn
         nx, ny, nz = wn
         c = st.v[:3]
         np.multiply(q[1], nz, out=c[0])
