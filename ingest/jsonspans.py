@@ -8,10 +8,12 @@ minus, ``0`` or a digit 1–9 and digits, an optional fraction and exponent, eac
 least one digit, and for the seven floats also ``NaN``, ``Infinity``, ``-Infinity`` as
 Python's ``json`` reads them; the two integers without fraction or exponent; the frame
 id: bytes up to the closing quote, no escape, no control byte), and the payload must
-end where the last literal does. Numbers are then parsed by Arrow where they lie (one
+end where the last literal does. The kernel also gives the numbers it can make exactly
+(integers of up to 18 digits, floats by Clinger's fast path: the value Python's
+correctly rounded ``float`` gives); the others are parsed by Arrow where they lie (one
 string array over the chunk buffer, 20 segments a message: each value, then the bytes
-up to the next; correctly rounded, as Python's ``float``; an integer ``-0`` is 0, not
--0.0), frame ids checked as UTF-8. Whatever is not regular is left to the caller.
+up to the next; correctly rounded too). An integer ``-0`` is 0, not -0.0. Frame ids are
+checked as UTF-8. Whatever is not regular is left to the caller.
 
 The kernel is compiled with numba (cached on disk); without numba, :func:`kernel` is
 None and the caller uses the numpy scan. (Splitting a piece across two threads, the
