@@ -126,7 +126,7 @@ class Resolver:
     problems: list[str] = field(default_factory=list)
     _tail: pa.Table | None = None  # TfTree.tail of the segments so far
     _tail_parts: list[LinkRows] = field(default_factory=list)  # ... with [frames]
-    _parts: list[LinkRows] = field(default_factory=list)  # TF samples since, by take_tf
+    _stores: dict[tuple[str, str, bool], _LinkStore] = field(default_factory=dict)  # take_tf's
     _part_index: dict[str, int] = field(default_factory=dict)
     _part_programs: list[str] = field(default_factory=list)
     _said: set[str] = field(default_factory=set)
@@ -211,7 +211,12 @@ class Resolver:
         rows come back as TRANSFORMS rows)."""
         blocks, lost, rest = decode_tf_links(pieces)
         static = topic.endswith(STATIC_TOPIC_SUFFIX)
-        self._parts.extend(LinkRows(b.parent, b.child, b.log_time, b.v, static) for b in blocks)
+        for b in blocks:
+            key = (b.parent, b.child, static)
+            store = self._stores.get(key)
+            if store is None:
+                store = self._stores[key] = _LinkStore(*key)
+            store.add(b.log_time, b.v)
         return lost, rest
 
     def _tree(self, tf: pa.Table, ahead: pa.Table | None, cut: int | None) -> TfTree:
@@ -220,9 +225,15 @@ class Resolver:
         if self.mapping.frames is not None:
             tables = [x for x in (tf, ahead) if x is not None and x.num_rows]
             rows = pa.concat_tables(tables) if tables else None
-            tree = TfTree.from_parts([*self._tail_parts, *self._parts], rows)
+            # the last (or only) segment's tree keeps the stores' arrays as they are
+            stored = [s.rows(owned=cut is None) for s in self._stores.values()]
+            tree = TfTree.from_parts([*self._tail_parts, *stored], rows)
             self._tail_parts = tree.tail_parts(cut)
-            self._parts = [] if cut is None else _samples_from(self._parts, cut)
+            kept = [] if cut is None else _samples_from(stored, cut)
+            self._stores = {}
+            for part in kept:
+                key = (part.parent, part.child, part.on_static)
+                self._stores.setdefault(key, _LinkStore(*key)).add(part.log_time, part.v)
             return tree
         pieces = [x for x in (self._tail, tf, ahead) if x is not None and x.num_rows]
         rows = pa.concat_tables(pieces) if pieces else SCHEMAS[Role.TRANSFORM].empty_table()
@@ -435,6 +446,35 @@ class Resolver:
             else:
                 why = f"feature {fid[j]!r} is not defined for program {prog[j]!r}"
             lost[(topic[j], why)] += 1
+
+
+class _LinkStore:
+    """One link's samples from one kind of topic, in arrival order: grown in place
+    (``ndarray.resize``: a large buffer is remapped, not copied), so that each sample
+    is written once and the tree can take the arrays as they are."""
+
+    def __init__(self, parent: str, child: str, on_static: bool) -> None:
+        self.parent, self.child, self.on_static = parent, child, on_static
+        self.t = np.empty(0, np.int64)
+        self.v = np.empty((0, 7))  # (capacity, 7): one sample a row
+        self.n = 0
+
+    def add(self, t: I64, v: F64) -> None:
+        """Append samples ``t`` with values ``v`` (7, m)."""
+        end = self.n + t.size
+        if end > self.t.size:  # no views of the buffers exist until rows()
+            cap = max(end, 2 * self.t.size, 1 << 12)
+            self.t.resize(cap, refcheck=False)
+            self.v.resize((cap, 7), refcheck=False)
+        self.t[self.n : end] = t
+        self.v[self.n : end] = v.T
+        self.n = end
+
+    def rows(self, *, owned: bool) -> LinkRows:
+        """The samples so far; the store must not grow afterwards (views of its buffers)."""
+        return LinkRows(
+            self.parent, self.child, self.t[: self.n], self.v[: self.n].T, self.on_static, owned
+        )
 
 
 def _samples_from(parts: list[LinkRows], cut: int) -> list[LinkRows]:

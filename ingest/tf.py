@@ -117,8 +117,9 @@ class LinkRows(NamedTuple):
     parent: str
     child: str
     log_time: I64  # (m,)
-    v: F64  # (7, m): x, y, z (mm), qw, qx, qy, qz
+    v: F64  # (7, m): x, y, z (mm), qw, qx, qy, qz (rows may be strided)
     on_static: bool  # published on a ``tf_static`` topic
+    owned: bool = False  # the tree may keep these arrays and clean them in place
 
 
 class Tree(NamedTuple):
@@ -176,7 +177,7 @@ class Pose(NamedTuple):
 @dataclass(frozen=True)
 class _Data:
     times: I64  # (m,) strictly increasing log_time_ns
-    v: F64  # (7, m): x, y, z, qw, qx, qy, qz, each row contiguous
+    v: F64  # (7, m): x, y, z, qw, qx, qy, qz (rows contiguous, or strided over samples)
 
 
 class _Dyn(NamedTuple):
@@ -230,9 +231,12 @@ class TfTree:
         TRANSFORMS table, as :meth:`from_table` would build it from all of them in that
         order: each link's samples are copied once, into its own arrays."""
         per_link: dict[tuple[str, str], list[tuple[I64, Bool, F64]]] = defaultdict(list)
+        owned: set[tuple[str, str]] = set()
         for part in parts:
             static = np.full(part.log_time.size, part.on_static)
             per_link[part.parent, part.child].append((part.log_time, static, part.v))
+            if part.owned:
+                owned.add((part.parent, part.child))
         if transforms is not None:
             missing = [c for c in _COLUMNS if c not in transforms.column_names]
             if missing:
@@ -252,15 +256,14 @@ class TfTree:
         links: dict[tuple[str, str], Link] = {}
         data: dict[tuple[str, str], _Data] = {}
         for name, got in per_link.items():
-            if len(got) == 1 and transforms is not None and not parts:
-                t, static, v = got[0]  # gathered for this tree alone: cleaned in place
+            if len(got) == 1 and (name in owned or (transforms is not None and not parts)):
+                t, static, v = got[0]  # this tree's own arrays: cleaned in place
+                good = _clean_blocks(v)
             else:
-                t = np.concatenate([g[0] for g in got])
-                static = np.concatenate([g[1] for g in got])
-                v = np.concatenate([g[2] for g in got], axis=1)
+                t, static, v, good = _joined(got)
             if t.size == 0:
                 continue
-            built = _build(name, t, static, v)
+            built = _build(name, t, static, v, good)
             if built is not None:
                 links[name], data[name] = built
         return cls(dict(sorted(links.items())), data)
@@ -617,15 +620,53 @@ def _gather(batches: list[_Batch], counts: I64) -> list[tuple[I64, Bool, F64]]:
     return out
 
 
-def _build(name: tuple[str, str], t: I64, on_static: Bool, v: F64) -> tuple[Link, _Data] | None:
-    """One link from its rows in table order: sorted, cleaned, static or dynamic."""
+def _clean(v: F64) -> Bool:
+    """Quaternions (rows 3–6) renormalised in place; which columns are all finite."""
+    w, x, y, z = v[3:]
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        # in this order: what einsum("ij,ij->j") sums for rows, whatever their strides
+        v[3:] /= np.sqrt(((w * w + x * x) + y * y) + z * z)
+    good: Bool = np.asarray(np.isfinite(v).all(axis=0), np.bool_)
+    return good
+
+
+_JOIN_BLOCK = 1 << 14  # columns cleaned at a time: they stay in cache
+
+
+def _clean_blocks(v: F64) -> Bool:
+    """:func:`_clean` a block of columns at a time (no full-size temporaries)."""
+    good = np.empty(v.shape[1], np.bool_)
+    for s in range(0, v.shape[1], _JOIN_BLOCK):
+        good[s : s + _JOIN_BLOCK] = _clean(v[:, s : s + _JOIN_BLOCK])
+    return good
+
+
+def _joined(got: list[tuple[I64, Bool, F64]]) -> tuple[I64, Bool, F64, Bool]:
+    """One link's pieces end to end, each cleaned (:func:`_clean`) as it is copied in:
+    no full-size temporaries."""
+    n = sum(g[0].size for g in got)
+    t, static, v = np.empty(n, np.int64), np.empty(n, np.bool_), np.empty((7, n))
+    good = np.empty(n, np.bool_)
+    a = 0
+    for gt, gs, gv in got:
+        b = a + gt.size
+        t[a:b], static[a:b], v[:, a:b] = gt, gs, gv
+        for s in range(a, b, _JOIN_BLOCK):
+            e = min(s + _JOIN_BLOCK, b)
+            good[s:e] = _clean(v[:, s:e])
+        a = b
+    return t, static, v, good
+
+
+def _build(
+    name: tuple[str, str], t: I64, on_static: Bool, v: F64, good: Bool
+) -> tuple[Link, _Data] | None:
+    """One link from its rows in table order, cleaned (``good``: all finite): sorted,
+    the bad rows dropped, static or dynamic."""
     published = t.size
     if not (t[1:] >= t[:-1]).all():
         order = np.argsort(t, kind="stable")
-        t, on_static, v = t[order], on_static[order], v[:, order]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        v[3:] /= np.sqrt(np.einsum("ij,ij->j", v[3:], v[3:]))
-    good = np.isfinite(v).all(axis=0)
+        t, on_static, v, good = t[order], on_static[order], v[:, order], good[order]
     rejected = published - int(np.count_nonzero(good))
     if rejected:
         t, on_static, v = t[good], on_static[good], v[:, good]
@@ -653,7 +694,8 @@ def _build(name: tuple[str, str], t: I64, on_static: Bool, v: F64) -> tuple[Link
         first_ns=int(t[0]),
         last_ns=int(t[-1]),
     )
-    return link, _Data(np.ascontiguousarray(t), np.ascontiguousarray(v))
+    # v as given: a strided (7, m) view of (m, 7) samples is read in place
+    return link, _Data(np.ascontiguousarray(t), v)
 
 
 # --- batched rigid-body algebra (components, scalar-first quaternions) -----------------
