@@ -75,6 +75,7 @@ from correct.solvers.fit import (
 )
 from correct.solvers.lsq import lsq6
 from correct.solvers.surface_linalg import (
+    argmax0,
     back_substitute,
     centring,
     congruent_fast,
@@ -110,6 +111,11 @@ __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "su
 
 DEFAULT_RANK_TOL = 1e-6
 _ITERATIONS = 30
+# The largest last step (rad, or mm over the contacts' RMS radius) after which
+# :func:`_free_fit` takes the sigmas from the normal matrix before it: their relative
+# error is of this order (on the ±1.5°, ±2 mm 3-2-1 shift at most 7e-7). The loop
+# evaluates again unless all but 1/64 of a chunk's parts are that close.
+_MOVED_TOL = 1e-6
 # Parts per chunk: a chunk's (6, 6, n) planes (1.2 MB) stay in the 2 MB L2 cache
 # (8,192, the point solvers' chunk, measured 10 % slower).
 _CHUNK = 4096
@@ -336,20 +342,22 @@ def _free_fit(
     pivots exceed ``rank_tol`` has all six solved whatever the order within the
     translations; the others are left to :func:`identify`. That factor is also the
     first step's. Gauss-Newton in the body frame until every step is below
-    ``_NEAR_ATOL`` (relative; at most ``_FREE_EVALS`` evaluations); the last step is
-    then checked and refined by a chord step: the gradient at the new iterate with the
-    last evaluation's factor, the Newton step to a relative ``1e-6`` or so (its iterate
-    moved by at most ``_NEAR_ATOL``), at a third of an evaluation. A part
-    is vouched for when that step is below ``_STEP_ATOL`` (:func:`_converged`, the
-    criterion of :func:`_general`; the next one would be of the order of its square).
-    The sigmas come from the last evaluation's normal matrix (its iterate within that
-    last step of the solution: a few 1e-7 relative at most).
+    ``_NEAR_ATOL`` (relative) and all but a 64th of them below ``_MOVED_TOL`` (at most
+    ``_FREE_EVALS`` evaluations; the one after a step below ``_LAST_ATOL`` in the
+    parameters). The last step is then checked and refined by a chord step: the
+    gradient at the new iterate with the last evaluation's factor, the Newton step to a
+    relative ``1e-6`` or so (its iterate moved by at most ``_NEAR_ATOL``), at a third
+    of an evaluation. A part is vouched for when that step is below ``_STEP_ATOL``
+    (:func:`_converged`, the criterion of :func:`_general`; the next one would be of the
+    order of its square) and the step before it below ``_MOVED_TOL``: the sigmas come
+    from the last evaluation's normal matrix, that step away from the solution.
     """
     n = st.wsum.shape[0]
     aug0 = _augmented(st, None, np.zeros((3, n)))
     low0, sing0 = factor(_identity_order(aug0))
     radius, centre = _scale(st)
     fail = sing0 | ~_all_determined(low0, st, radius, rank_tol)
+    safe_radius = np.where(radius > 0.0, radius, 1.0)
     angles, t = _start(nom, meas, sig, st.surf.T, used)
     x = np.concatenate([angles, t])
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
@@ -369,7 +377,15 @@ def _free_fit(
             if singular.any():
                 step[:, singular] = 0.0
             x_new = x + step
-            if evals >= _FREE_EVALS or _converged(step, x_new, _NEAR_ATOL).all():
+            # The normal matrix at x serves the sigmas if the step is small against the
+            # solution's scale: its relative error is about the step's angle plus its
+            # translation over the contacts' RMS radius.
+            moved = np.max(np.abs(step[:3]), axis=0)
+            moved += np.max(np.abs(step[3:]), axis=0) / safe_radius
+            if evals >= _FREE_EVALS or (
+                _converged(step, x_new, _NEAR_ATOL).all()
+                and np.count_nonzero(~(moved <= _MOVED_TOL)) <= n // 64
+            ):
                 break
             # The next step expected near: the normal matrix turned to the parameters
             # now (its factor then serves the chord step and the sigmas).
@@ -395,7 +411,7 @@ def _free_fit(
         else:
             delta = _to_step(solve_factored(low[:6], g[6]), rot, axes)
         x_fin = x_new + delta
-        fail |= singular | ~_converged(delta, x_fin)
+        fail |= singular | ~_converged(delta, x_fin) | ~(moved <= _MOVED_TOL)
     if params:
         low_h, sing_h = low, singular
     else:
@@ -446,13 +462,16 @@ def _translations_determined(e: F64, tol: float) -> Bool:
     n = e.shape[2]
     flat = e.reshape(9, n)
     diag = flat[[0, 4, 8]]
-    j = np.argmax(diag, axis=0)
+    j = argmax0(diag)
     p1 = np.max(diag, axis=0)
     ia = np.where(j == 0, 1, 0)
     ib = np.where(j == 2, 1, 2)
 
+    line = flat.reshape(-1)
+    part = np.arange(n)
+
     def at(r: npt.NDArray[np.intp], c: npt.NDArray[np.intp]) -> F64:
-        out: F64 = np.take_along_axis(flat, (3 * r + c)[None], axis=0)[0]
+        out: F64 = line[(3 * r + c) * n + part]
         return out
 
     e_aj, e_bj = at(ia, j), at(ib, j)

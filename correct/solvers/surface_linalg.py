@@ -10,6 +10,7 @@ condition estimate are written the same way.
 from __future__ import annotations
 
 import numpy as np
+import numpy.typing as npt
 
 from correct.solvers.fit import F64, Bool, rot_from_trig, trig
 
@@ -261,19 +262,19 @@ def identify(hs: F64, candidates: Bool, rank_tol: float) -> Bool:
     :mod:`~correct.solvers.surface` docstring: translations first, pivoting, then
     ``C, A, B``)."""
     s = hs.copy()
+    n = s.shape[2]
     chosen = np.zeros_like(candidates)
     for _ in range(3):
         diag = np.where(candidates[3:] & ~chosen[3:], np.einsum("iin->in", s[3:, 3:]), -np.inf)
-        best = np.argmax(diag, axis=0)
+        best = argmax0(diag)
         take = np.max(diag, axis=0) > rank_tol
         if not take.any():
             break
-        pivot = (best + 3)[None, None, :]
         chosen[3:] |= take & (best == np.arange(3)[:, None])
         # One Schur-complement step on each part's pivot column (none where not taken):
         # s_ab -= (s_aj / s_jj) s_jb, the order of :func:`eliminate`'s operations.
-        col = np.take_along_axis(s, pivot, axis=1)[:, 0, :]  # s[:, j]
-        piv = np.take_along_axis(col, pivot[0], axis=0)[0]
+        col = column(s, best + 3)  # s[:, j]
+        piv = col.reshape(-1)[(best + 3) * n + np.arange(n)]
         f = np.where(take, 1.0 / np.where(take, piv, 1.0), 0.0)
         s -= (col * f)[:, None, :] * col[None, :, :]
     order = list(KEEP_ROTATIONS)
@@ -290,8 +291,7 @@ def largest_eigenvalue(h: F64, keep: Bool) -> F64:
     # dominates there), a few steps then suffice.
     every = bool(keep.all())
     diag = np.einsum("iin->in", h)
-    col = np.argmax(diag if every else np.where(keep, diag, -np.inf), axis=0)
-    v = np.take_along_axis(h, col[None, None, :], axis=1)[:, 0, :]
+    v = column(h, argmax0(diag if every else np.where(keep, diag, -np.inf)))
     if not every:
         v = np.where(keep, v, 0.0)
     for _ in range(POWER_STEPS):
@@ -301,3 +301,24 @@ def largest_eigenvalue(h: F64, keep: Bool) -> F64:
         v = np.divide(hv, lam, out=hv)
     hv = np.einsum("ijn,jn->in", h, v)
     return np.asarray(np.einsum("in,in->n", v, hv))
+
+
+def argmax0(d: F64) -> npt.NDArray[np.intp]:
+    """``np.argmax(d, axis=0)`` of ``(p, n)`` planes (the first of equal maxima), by the
+    maximum and comparisons: numpy's reduction over a short leading axis is slow."""
+    top = np.max(d, axis=0)
+    if not bool(np.isfinite(top).all()):
+        out: npt.NDArray[np.intp] = np.argmax(d, axis=0)
+        return out
+    idx = np.full(d.shape[1], d.shape[0] - 1, dtype=np.intp)
+    for j in range(d.shape[0] - 2, -1, -1):
+        idx[d[j] == top] = j
+    return idx
+
+
+def column(h: F64, col: npt.NDArray[np.intp]) -> F64:
+    """``h[:, col[i], i]`` of ``(p, q, n)`` planes, as ``(p, n)``: one flat gather
+    (``take_along_axis`` builds broadcast index arrays, 6× slower)."""
+    n = h.shape[2]
+    out: F64 = np.ascontiguousarray(h).reshape(h.shape[0], -1)[:, col * n + np.arange(n)]
+    return out

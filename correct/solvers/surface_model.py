@@ -103,8 +103,8 @@ def _stats(nom: F64, meas: F64, sig: F64, nrm: F64 | None, used: Bool) -> _Stats
     s1, m1 = np.zeros((3, n)), np.zeros((3, n))
     s2, m2 = np.zeros((3, 3, n)), np.zeros((3, 3, n))
     v = np.empty((6, k, n))
-    e_mat = np.einsum("ikn,jkn->ijn", ws * nnt, nnt)  # Σ w n nᵀ over surface points
     np.multiply(np.sqrt(ws), nnt, out=v[3:])  # √w n: √w c and √w r from it
+    e_mat = np.einsum("ikn,jkn->ijn", v[3:], v[3:])  # Σ w n nᵀ over surface points
     pn = np.einsum("ikn,ikn->kn", nt, v[3:])
     wp = wpt.sum(axis=0)
     if any_point:  # else every point sum is 0
