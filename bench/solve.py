@@ -227,39 +227,47 @@ benchmark, whose samples fall on random segments.
 Timings vary by ±30 % between runs on this shared 2-core machine.
 
 The mixed point / surface solver (`correct.solvers.surface.lsq_surface`; "s" surface
-points, "p" point features): per 8,192-part chunk the statistics of the features, the
-normal equations at the identity (which also decide the solved parameters: one gathered
-Schur step per translation round), three Gauss-Newton steps and a fourth that certifies
-the third, then the sigmas and the condition number (power iteration on the centred,
-scaled block and its inverse). Each evaluation is one contraction: the rows √w c, √w n
-of the surface points (√w folded into the normals) against √w c, √w r give C, Dᵀ and the
-gradient of the body-frame system at once, written into an augmented (7, 6, n) array
-whose Cholesky factor by columns carries the forward substitution. The step that
-follows a small one is solved in the parameters, so its factor (no second Cholesky)
-serves the sigmas; the inverse and the congruences are per-block contractions.
-Results move at rounding level only: against 25ef4ad on 100k parts of every pattern,
-locks, dofs, unknown sigmas and mixed parts: identical statuses, reasons and dofs,
-offsets ≤ 2e-13 mm / rad, sigmas and condition numbers ≤ 3e-15 relative — below what
-the old code itself moves by when the measured points are perturbed by one ulp. The
-exceptions sit at that same one-ulp sensitivity: slowly converging, ill-conditioned
-masked parts (offsets 6e-9 mm, sigmas 8e-10; the old code under the one-ulp
-perturbation: 2e-8, 2e-9), four-step condition estimates of ~300 of 50k masked parts
-(tens of per cent either way: a tie between equal diagonal entries picks the start
-vector) and, in robust_surface on 10k parts with an injected outlier, the verdicts of
-4 parts (3 other parts under the one-ulp perturbation): leave-one-out fits whose step
-count depends on what else is in their chunk. Chunks stay
-at 8,192: the Gauss-Newton loop stops when every part of a chunk has converged, so a
-smaller chunk changes how many steps a slowly converging part takes (1e-9 mm), and
-4,096 measured only ~5 % faster. Before this rework (25ef4ad) 3-2-1 ran at ~171,000
-parts/s (lsq6 ~840,000 in the same run); CPU-time A/B in one process on the loaded
-machine: ~168–195k → ~218–249k (+25–30 %), lsq6 680–810k there. Where the time goes
-now (line profile of 3-2-1): the four evaluations ~25 %, the Cholesky solves ~9 %,
-identification and its scaling ~12 %, statistics and normals ~9 %, the two power
-iterations ~8 %, assembly of residuals and quaternions ~8 %, the inverse,
-congruences and the turn to the parameters ~12 %, the six sines/cosines per iterate
-~5 %. Every numpy pass is over (k, n) or (6, 6, n) planes of an 8,192-part chunk
-(2.4 MB per 6×6 plane set, past the 2 MB L2), so the passes are bound by L3 bandwidth
-and none dominates; the 300k target needs roughly another 20 % off everything."""
+points, "p" point features), per 4,096-part chunk (its (6, 6, n) planes, 1.2 MB, stay
+in L2). With every parameter free (3-2-1, mixed: no locks, no dofs, six equations or
+more) a fast path (`_free_fit`): the statistics; the normal equations at the identity
+(one contraction into an augmented (7, 6, n) system) factored in the identification's
+order — translations, then C, A, B — so that the factor's pivots are the rotations'
+Schur complements and, with the greedy pivots of the 3×3 translation block, decide that
+all six are determined (no separate Schur rounds); that factor also gives the first
+step. Gauss-Newton in the body frame until the steps are small (3-2-1 from the
+identity: 2.1 mm, 0.16 mm, 1e-4 mm), the evaluation after a step below 0.3 (relative)
+turned to the parameters and factored there; the last step is then certified and
+refined by a chord step (the gradient at the new iterate, the last factor: a third of
+an evaluation) instead of a fourth evaluation, and that factor serves the sigmas. Parts
+it cannot vouch for — not all six determined, singular, the chord step above 1e-6
+(relative), or the last step above 1e-6 against the solution's scale (rad, mm over the
+contacts' RMS radius: the sigmas' normal matrix is that step away) — are solved again
+by the general path (none on these shifts; ±5°, ±10 mm none; ±20°, ±50 mm a quarter).
+Then the condition number (4-step power iterations on the centred, scaled block and its
+inverse) and the assembly (the quaternion from the angles' sines and cosines by
+half-angle identities; cosines as √(1 − sin²) below 1 rad).
+Results against the previous code (4fa9b87), 200k parts of 3-2-1, 2+1+1, 1d and 40k of
+mixed parts (1, 3, 4 points + 3-2-1, unknown sigmas, masks), ±5°/±10 mm, ±20°/±50 mm,
+±0.01°/0.01 mm and 20 µm shifts, 2d, 3d, a lock: identical statuses, reasons, dofs and
+robust_surface verdicts (mixed parts, 2 % with a 0.5 mm outlier);
+six-surface parts that determine only some parameters, interleaved with 3-2-1 parts:
+the same reasons; offsets ≤ 6e-13 mm / 2e-15 rad,
+residuals ≤ 5e-13 mm, quaternions ≤ 1e-15; sigmas ≤ 8e-7 relative and condition numbers
+≤ 3e-6 (the extreme ±20°/±50 mm shift; ±1.5°/±2 mm 3-2-1: 4e-7 and 1e-6), because they
+come from the normal matrix one step of ~1e-4 mm before the solution; parameter-held
+patterns (2+1+1, 1d, locks) within 3e-15. The touch rows of bench/accuracy.py are
+unchanged digit for digit. Same run, CPU time, best of 15 interleaved (32,768 parts,
+load 2.3–2.7): 3-2-1 155–174k → 193–208k parts/s (+20–25 %), lsq6 457–516k there;
+2+1+1 +4 %, 1d +9 %, mixed within noise. Where 3-2-1's time goes now (line profile):
+statistics 10 %, the identity's system, factor and identification 14 %, the two
+Gauss-Newton evaluations with their solves 29 %, the chord step 7 %, the final
+sines and the quaternion 3 %, sigmas and condition number 25 % (the two 4-step power
+iterations 11 %, the two congruences 8 %, the inverse 4 %), residuals and fit
+statistics 8 %. Every pass is over (k, n) or (6, 6, n) planes and none dominates; the
+300k target needs another third off everything, i.e. fewer passes than the three
+evaluations, the 6×6 inverse and the condition estimate take at least. Tried and not
+kept: chunks of 2,048–8,192 (within the ±10 % noise); a chord step with the previous
+Jacobian's moments (cheaper, but biased by the residuals: mixed offsets moved 1e-9 mm)."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

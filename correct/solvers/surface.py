@@ -22,12 +22,21 @@ parameter of a chunk is held the steps are solved in the body frame and mapped t
 parameters (:func:`_body_step`, the same iterates), the normal matrix turned to the
 parameters once, for the sigmas.
 
+**Every parameter free** (3-2-1, mixed parts; no locks, no ``dofs``, six equations or
+more): :func:`_free_fit` decides identifiability from the pivots of the first step's
+factor, stops Gauss-Newton once its steps are small and certifies the last one by a
+chord step (the new gradient, the last factor) instead of another evaluation; the parts
+it cannot vouch for (not all six determined, singular, slow to converge) are solved
+again by the general path. Its results agree with the general path's to rounding in the
+offsets (a few 1e-13 mm) and within 1e-6 relative in the sigmas and condition numbers
+(taken from the normal matrix one small step before the solution).
+
 **Identifiability** (:func:`~correct.solvers.surface_linalg.identify`): the normal
 matrix at the identity, scaled per unit weight with the rotations times the RMS radius
 ``L`` of the contact points (1 on the diagonal for a well spread cloud), is reduced
-column by column in the order
-*translations first* — at each step the free translation with the largest remaining
-Schur complement (pivoting: the axis closest to the measured normals) — *then C, A, B*.
+column by column in the order *translations first* — at each step the free
+translation with the largest remaining Schur complement (pivoting: the axis closest to
+the measured normals) — *then C, A, B*.
 A parameter is solved when its Schur complement given the parameters already chosen
 exceeds ``rank_tol`` (default 1e-6: its 1-σ would otherwise be more than 1000 times that
 of a well spread cloud of the same size); the others are held at 0. This is the
