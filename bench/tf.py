@@ -35,15 +35,19 @@ from ingest.tf import TfTree
 T0 = 1_765_000_000_000_000_000
 CHAIN = ("world", "tool0")
 NOTE = (
-    "What bounds these: `from_table` is one dictionary encoding per frame column, one"
-    " mask per link (an argsort above 32 links) and a gather of each link's rows, so "
+    "What bounds these: `from_table` works batch by batch (no combined chunks): each"
+    " batch's frame names dictionary-encoded, one mask per link (an argsort above 32 "
+    "links) and each link's rows gathered once into its own arrays, so "
     "it is memory-bandwidth bound on the interleaved 250 Hz links (a positioner at "
     "250 Hz makes this 23 M rows, more than the ~14 M of a cell without one). "
     "`samples` reads the nearest dynamic link's own rows directly (no search) and "
     "interpolates the other dynamic links with one `searchsorted` each; static links "
     "fold into constants; the batched lerp/slerp and quaternion products run over "
-    "8,192-sample chunks that stay in cache. `lookup` at arbitrary times also "
-    "interpolates the nearest link. The tree keeps 7 float64 and one int64 per "
+    "8,192-sample chunks that stay in cache. `lookup` at the same times finds that "
+    "they are flange's own samples (one comparison) and reads them as `samples` does; "
+    "at other times it interpolates every dynamic link. A mapped log's TCP skips "
+    "`from_table` altogether (`TfTree.from_parts`, bench/mapped.py). The tree keeps 7 "
+    "float64 and one int64 per "
     "dynamic sample (1.4 GB here); the whole run peaked at 15 GB RSS (table building,"
     " the tree and both baselines together, not measured apart). Timings vary by ±30 "
     "% between runs on this shared 2-core machine (an earlier run while other test "
@@ -268,7 +272,7 @@ def main() -> int:
         f"| `TfTree.from_table` | {n_rows:,} rows | {t_tree:.2f} | {n_rows / t_tree:,.0f} rows/s |",
         f"| `samples(world, tool0)` | {n:,} samples × {k} links | {t_samples:.2f} | "
         f"{n * k / t_samples:,.0f} links/s |",
-        f"| `lookup(world, tool0, t)` (interpolates flange too) | {len(ts):,} × {k} links "
+        f"| `lookup(world, tool0, t)` at those times | {len(ts):,} × {k} links "
         f"| {t_lookup:.2f} | {len(ts) * k / t_lookup:,.0f} links/s |",
         f"| from_table + samples | {n_rows:,} rows | {total:.2f} | {n_rows / total:,.0f} rows/s |",
         f"| scipy `np.interp` + `Slerp` + `Rotation` products, vectorised | {n:,} × {k} "

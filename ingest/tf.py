@@ -485,7 +485,8 @@ class TfTree:
             for item in plan:
                 if isinstance(item, _Dyn):
                     if item.at is not None:
-                        p = _rows(item.data.v[:, item.at + s : item.at + e])
+                        # one transposing copy a chunk: contiguous rows for the algebra
+                        p = _rows(np.ascontiguousarray(item.data.v[:, item.at + s : item.at + e]))
                     else:
                         p, inside = _interp(item.data, tc)
                         ok &= inside
