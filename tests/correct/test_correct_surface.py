@@ -349,3 +349,28 @@ def test_a_fit_still_moving_after_the_last_iteration_is_not_reported() -> None:
     assert all("no convergence" in r for r in short.reason)
     full = lsq_surface(nom, meas, sig, nrm)
     assert not full.degenerate.any()
+
+
+def test_the_all_free_fast_path_agrees_with_the_general_path() -> None:
+    # 3-2-1 parts (the fast path), large offsets, and parts whose six searches fix only
+    # some parameters (re-solved by the general path) in one chunk; `dofs` forces the
+    # general path on the same parts.
+    nom, meas, sig, nrm, _ = _pattern_batch("3-2-1", 600, seed=21)
+    big = touch_offsets("3-2-1", 100, np.random.default_rng(22), max_tilt_deg=8.0,
+                        max_offset_mm=20.0)  # fmt: skip
+    rot = matrix_from_angles(big[:, 0], big[:, 1], big[:, 2])
+    meas[:100] = touch_contacts(nom[0], nrm[0], rot, big[:, 3:], SIGMA, np.random.default_rng(23))
+    nrm[100:150] = [0.0, 0.0, 1.0]  # all on the top face: A, B, pz only
+    fast = lsq_surface(nom, meas, sig, nrm)
+    assert set(dofs_text(fast.solved[100:150])) == {"A,B,pz"}
+    full = np.flatnonzero(fast.solved.all(axis=1))
+    assert full.size == 550 and not fast.degenerate.any()
+    general = lsq_surface(nom[full], meas[full], sig[full], nrm[full],
+                          dofs=np.ones((full.size, 6), dtype=bool))  # fmt: skip
+    assert not general.degenerate.any()
+    np.testing.assert_allclose(fast.angles[full], general.angles, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.translation[full], general.translation, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.residual_mm[full], general.residual_mm, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fast.sigma[full], general.sigma, rtol=1e-5)
+    np.testing.assert_allclose(fast.condition[full], general.condition, rtol=1e-4)
+    np.testing.assert_allclose(fast.quat_wxyz[full], general.quat_wxyz, rtol=0, atol=1e-12)
