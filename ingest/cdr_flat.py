@@ -256,34 +256,58 @@ def read_flat(piece: Piece, leaves: tuple[Leaf, ...], wanted: frozenset[int]) ->
         raise Irregular("buffer too short to gather from")
     ok = cdr_le(buf, starts, lengths)
     s = np.where(ok, starts, 0)
-    end = s + np.where(ok, lengths, 0)
-    o = s + 4  # after the encapsulation header
+    size_of = np.where(ok, lengths, 0)
+    end = s + size_of
+    # While every message's cursor sits at the same offset from its payload's start
+    # (strings so far of one length, the usual case) the cursor is that one number:
+    # alignment and bounds in Python, one gather a field. Else, one cursor a message.
+    rel: int | None = 4  # after the encapsulation header
+    o = s + 4
     ramp = np.arange(8, dtype=np.int64)
     values: dict[int, npt.NDArray[np.generic]] = {}
     texts: dict[int, tuple[I64, I64]] = {}
     spans: list[tuple[I64, I64]] = []
     for i, leaf in enumerate(leaves):
-        if leaf.type_name == STRING:
-            o = s + align(o - s, 4)
-            ok &= o + 4 <= end
-            n = np.where(ok, _at(buf, np.where(ok, o, 0), ramp[:4], "<u4"), 0).astype(np.int64)
-            ok &= o + 4 + n <= end
-            spans.append((o + 4, np.maximum(n - 1, 0)))  # the NUL is not part of the text
+        string = leaf.type_name == STRING
+        dtype, size = ("<u4", 4) if string else PRIMITIVES[leaf.type_name]
+        if rel is not None:
+            rel = _align_rel(rel, size)
+            ok &= size_of >= rel + size
+            at = s + rel
+        else:
+            if size > 1:
+                o = s + align(o - s, size)
+            ok &= o + size <= end
+            at = o
+        value = _at(buf, np.where(ok, at, 0), ramp[:size], dtype)
+        if not string:
             if i in wanted:
-                texts[i] = spans[-1]
-            o = np.where(ok, o + 4 + n, o)
+                values[i] = value
+            if rel is not None:
+                rel += size
+            else:
+                o = at + size
             continue
-        dtype, size = PRIMITIVES[leaf.type_name]
-        if size > 1:
-            o = s + align(o - s, size)
-        ok &= o + size <= end
+        n = np.where(ok, value, 0).astype(np.int64)
+        ok &= at + 4 + n <= end
+        spans.append((at + 4, np.maximum(n - 1, 0)))  # the NUL is not part of the text
         if i in wanted:
-            values[i] = _at(buf, np.where(ok, o, 0), ramp[:size], dtype)
-        o = o + size
+            texts[i] = spans[-1]
+        lens = n[ok]
+        if rel is not None and (lens.size == 0 or bool((lens == lens[0]).all())):
+            rel += 4 + (int(lens[0]) if lens.size else 0)
+        else:
+            o = np.where(ok, at + 4 + n, at)
+            rel = None
     if spans:
         ok &= _ascii(buf, spans, ok)
     texts = {i: (at, np.where(ok, n, 0)) for i, (at, n) in texts.items()}
     return FlatRead(ok, values, texts)
+
+
+def _align_rel(rel: int, size: int) -> int:
+    """:func:`ingest.columnar.align` of one payload offset."""
+    return rel if size == 1 else 4 + (rel - 4 + size - 1) // size * size
 
 
 def _at(buf: U8, at: I64, ramp: I64, dtype: str) -> npt.NDArray[np.generic]:

@@ -30,6 +30,7 @@ import pyarrow as pa
 from mcap.reader import make_reader
 
 from . import wellknown as wk
+from .arrowbuild import empty_table, numbers, table_from_rows
 from .cdr_flat import (
     PRIMITIVES,
     STRING,
@@ -238,7 +239,7 @@ class MappedDecoder:
             n = sum(p[1].size for p in pieces)
             lost[f"schema '{self.schema_name}' unusable: {type(exc).__name__}: {exc}"] = n
             self.one_by_one += n
-            return schema.empty_table(), lost, ignored
+            return empty_table(schema), lost, ignored
         tables: list[pa.Table] = []
         for piece in pieces:
             if piece[1].size == 0:
@@ -251,7 +252,7 @@ class MappedDecoder:
             if table.num_rows:
                 tables.append(table)
         if not tables:
-            return schema.empty_table(), lost, ignored
+            return empty_table(schema), lost, ignored
         return (pa.concat_tables(tables) if len(tables) > 1 else tables[0]), lost, ignored
 
     # --- per message ----------------------------------------------------------------
@@ -377,7 +378,7 @@ class MappedDecoder:
                 continue
             rows.append(row)
         schema = SCHEMAS[Role.PART_EVENT]
-        return pa.Table.from_pylist(rows, schema=schema) if rows else schema.empty_table()
+        return table_from_rows(rows, schema) if rows else empty_table(schema)
 
     def _rows(
         self,
@@ -402,13 +403,13 @@ class MappedDecoder:
             rest = np.arange(piece[1].size)
         rows, at = self._one_by_one(piece, rest, parse, lost) if rest.size else ([], [])
         if not rows:
-            return schema.empty_table() if fast is None else fast
-        slow = pa.Table.from_pylist(rows, schema=schema)
+            return empty_table(schema) if fast is None else fast
+        slow = table_from_rows(rows, schema)
         if fast is None or fast.num_rows == 0:
             return slow
         both = pa.concat_tables([fast, slow])
         order = np.argsort(np.concatenate([done, np.asarray(at, np.int64)]), kind="stable")
-        return both.take(pa.array(order, pa.int64()))
+        return both.take(numbers(order, pa.int64()))
 
     def _feature_columns(self, f: _Flat, piece: Piece) -> tuple[pa.Table, npt.NDArray[np.int64]]:
         e = self.entry
