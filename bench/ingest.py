@@ -228,6 +228,7 @@ def write_shift(hours: float, root: Path) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--messages", type=int, default=1_000_000)
+    ap.add_argument("--repeat", type=int, default=3, help="best of, posetrail and rerun")
     ap.add_argument("--no-rss", action="store_true")
     ap.add_argument("--rss-hours", type=float, nargs=2, default=(1.0, 8.0))
     ap.add_argument("--encodings", nargs="+", default=["ros2", "json", "protobuf"])
@@ -251,7 +252,13 @@ def main() -> int:
         if "json" in files and next(iter(files)) != "json":  # and numba's compiled kernel
             posetrail(files["json"])
         for enc, path in files.items():
-            mine, s_mine = _rate(lambda p=path: posetrail(p), n)
+            # posetrail and rerun interleaved, best of --repeat (the machine is shared:
+            # a single run of either swings with whatever else the cores are doing).
+            s_mine = s_rr = float("inf")
+            for _ in range(args.repeat):
+                s_mine = min(s_mine, _rate(lambda p=path: posetrail(p), n)[1])
+                s_rr = min(s_rr, _rate(lambda p=path: rerun_convert(p, root / "out.rrd"), n)[1])
+            mine, rr = n / s_mine, n / s_rr
             if enc == "ros2":
                 base_name = "mcap-ros2-support iter_decoded_messages"
                 base, s_base = _rate(lambda p=path: decoded(p, Ros2Factory), n)
@@ -261,7 +268,6 @@ def main() -> int:
             else:
                 base_name = "mcap iter_messages + json.loads"
                 base, s_base = _rate(lambda p=path: json_baseline(p), n)
-            rr, s_rr = _rate(lambda p=path: rerun_convert(p, root / "out.rrd"), n)
             rows.append(
                 f"| {enc} | {mine / 1e6:.2f}M/s ({s_mine:.2f} s) | {base_name}: "
                 f"{base / 1e6:.3f}M/s ({s_base:.2f} s) | {mine / base:.1f}× | "
@@ -285,9 +291,10 @@ def main() -> int:
     body = [
         f"Machine: {machine()}.",
         "",
-        f"{n} TCP poses per file, zstd chunks of 1 MiB, one core (single process); whole",
-        "`read_log` (sha256, scan, decompress, decode, canonical Arrow table) against each",
-        "baseline on the same file in the same run. The `posetrail ingest` row is the real",
+        f"{n} TCP poses per file, zstd chunks of 1 MiB, one process; whole `read_log` (sha256,",
+        "scan, decompress, decode, canonical Arrow table) against each baseline on the same",
+        "file in the same run; posetrail and `rerun mcap convert` interleaved, best of",
+        f"{args.repeat}, the Python baseline once. The `posetrail ingest` row is the real",
         "command in a child process (read, Parquet store commit, report; bytecode cached, as",
         "installed), best of 3, whole and with start-up subtracted (start-up: the same",
         "command on a 10-message log), against the ros2 row's baseline run.",
