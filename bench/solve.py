@@ -14,6 +14,7 @@ Run: .venv/bin/python bench/solve.py   (writes bench/RESULTS.md)
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import sys
 from collections.abc import Callable
@@ -115,6 +116,7 @@ def main() -> int:
     parser.add_argument("--seed", type=int, default=7)
     parser.add_argument("--no-write", action="store_true", help="print only")
     args = parser.parse_args()
+    load_start = os.getloadavg()[0]
     rng = np.random.default_rng(args.seed)
     n = args.parts
     two = _shift(rng, n, 2)
@@ -181,9 +183,11 @@ def main() -> int:
         f"| {label} | {value:,.0f} | ≥ {target:,.0f} | {'met' if value >= target else 'MISSED'} |"
         for label, value, target in checks
     ]
+    load = f"{load_start:.1f} at the start, {os.getloadavg()[0]:.1f} at the end"
     body = f"""### Solver speed (bench/solve.py)
 
-Machine: {machine()} ({platform.machine()}); best of {args.repeat} runs, seed {args.seed}.
+Machine: {machine()} ({platform.machine()}); best of {args.repeat} runs, seed {args.seed};
+1-minute load average {load} (the machine is shared).
 A {n:,}-part synthetic shift (500 × 300 × 50 mm part, ±1.5°, ±2 mm, 5 µm noise); each
 solver call returns offsets, quaternions, first-order sigmas, condition numbers,
 residuals and fit statistics for every part.
@@ -256,9 +260,12 @@ residuals ≤ 5e-13 mm, quaternions ≤ 1e-15; sigmas ≤ 8e-7 relative and cond
 ≤ 3e-6 (the extreme ±20°/±50 mm shift; ±1.5°/±2 mm 3-2-1: 4e-7 and 1e-6), because they
 come from the normal matrix one step of ~1e-4 mm before the solution; parameter-held
 patterns (2+1+1, 1d, locks) within 3e-15. The touch rows of bench/accuracy.py are
-unchanged digit for digit. Same run, CPU time, best of 15 interleaved (32,768 parts,
-load 2.3–2.7): 3-2-1 155–174k → 193–208k parts/s (+20–25 %), lsq6 457–516k there;
-2+1+1 +4 %, 1d +9 %, mixed within noise. Where 3-2-1's time goes now (line profile):
+unchanged digit for digit. Old against new in one process, CPU time, best of 11–15
+interleaved (32,768 parts, load 2.1–2.7), four runs: 3-2-1 +20 to +28 % (e.g.
+156,150 → 200,210 parts/s with lsq6 at 542,761; 173,696 → 207,627 with lsq6 515,780);
+2+1+1 and 1d −7 to +25 % (their path is the general one, only its statistics and
+gathers leaner: noise), mixed −3 to +1 % (its lsq6 start is close already; the fast
+path saves little there). Where 3-2-1's time goes now (line profile):
 statistics 10 %, the identity's system, factor and identification 14 %, the two
 Gauss-Newton evaluations with their solves 29 %, the chord step 7 %, the final
 sines and the quaternion 3 %, sigmas and condition number 25 % (the two 4-step power
