@@ -485,8 +485,10 @@ class TfTree:
             for item in plan:
                 if isinstance(item, _Dyn):
                     if item.at is not None:
-                        # one transposing copy a chunk: contiguous rows for the algebra
-                        p = _rows(np.ascontiguousarray(item.data.v[:, item.at + s : item.at + e]))
+                        rows = item.data.v[:, item.at + s : item.at + e]
+                        if rows.strides[1] != rows.itemsize:  # samples of a store, strided:
+                            rows = np.ascontiguousarray(rows)  # one transposing copy a chunk
+                        p = _rows(rows)
                     else:
                         p, inside = _interp(item.data, tc)
                         ok &= inside
