@@ -22,8 +22,7 @@ from __future__ import annotations
 
 import struct
 from collections import Counter
-from collections.abc import Callable
-from typing import Final, NamedTuple, Protocol
+from typing import Final, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -291,18 +290,6 @@ def decode_tf_columnar(
     return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema), lost, rest
 
 
-class LinkSink(Protocol):
-    """Where one link's samples are written as they are decoded (``ingest.resolve``)."""
-
-    def reserve(self, m: int) -> tuple[I64, F64]:
-        """Room for ``m`` samples: their log times (m,) and values (7, m), to be filled."""
-        ...
-
-    def commit(self, keep: Bool | None) -> None:
-        """The reserved samples are written; ``keep`` the ones to keep (None: all)."""
-        ...
-
-
 class LinkBlock(NamedTuple):
     """One link's samples from one piece: the messages of one layout, one transform slot."""
 
@@ -314,13 +301,11 @@ class LinkBlock(NamedTuple):
 
 def decode_tf_links(
     pieces: list[Piece] | tuple[Piece, ...],
-    sink_for: Callable[[str, str], LinkSink] | None = None,
 ) -> tuple[list[LinkBlock], Counter[str], list[Piece]]:
     """:func:`decode_tf_columnar` for a TF tree alone (``ingest.tf.TfTree.from_parts``):
     each link's samples as they sit in the messages of a layout, with no TRANSFORMS
     table and no regrouping by link afterwards. The same messages are decoded, lost
-    (with the same reasons) or left to the per-message decoder. With ``sink_for`` the
-    samples are written straight into each link's sink (no blocks are returned)."""
+    (with the same reasons) or left to the per-message decoder."""
     blocks: list[LinkBlock] = []
     rest: list[Piece] = []
     lost: Counter[str] = Counter()
@@ -332,19 +317,9 @@ def decode_tf_links(
             slots = []
             bad = np.zeros(f.hit.size, bool)
             non_finite = np.zeros(f.hit.size, bool)
-            # a link twice in one message: through blocks (a sink holds one reservation)
-            sinks = (
-                [sink_for(p, c) for p, c in f.layout.links]
-                if sink_for is not None and len(set(f.layout.links)) == len(f.layout.links)
-                else None
-            )
-            for j, v_at in enumerate(f.layout.values_at):
+            for v_at in f.layout.values_at:
                 b = (v_at - _HEAD) // 8  # CDR alignment: in place
-                if sinks is not None:
-                    t_out, v = sinks[j].reserve(f.hit.size)
-                    np.take(log_times, f.hit, out=t_out)
-                else:
-                    v = np.empty((7, f.hit.size))
+                v = np.empty((7, f.hit.size))
                 for k in range(3):
                     np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
                 qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
@@ -358,17 +333,12 @@ def decode_tf_links(
                     non_finite[first] = ~finite[first]
                     bad |= fail
                 slots.append(v)
+            t = log_times[f.hit]
             if bad.any():
                 lost["non-finite coordinates"] += int(np.count_nonzero(bad & non_finite))
                 lost["orientation is not a unit quaternion"] += int(
                     np.count_nonzero(bad & ~non_finite)
                 )
-            if sinks is not None:
-                for sink in sinks:
-                    sink.commit(~bad if bad.any() else None)
-                continue
-            t = log_times[f.hit]
-            if bad.any():
                 t, slots = t[~bad], [v[:, ~bad] for v in slots]
             if t.size:
                 blocks.extend(

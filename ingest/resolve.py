@@ -209,16 +209,8 @@ class Resolver:
         """A CDR TF channel's messages, for the tree alone (``[frames]`` set): the reasons
         of those lost, and the pieces of those left to the per-message decoder (whose
         rows come back as TRANSFORMS rows)."""
+        blocks, lost, rest = decode_tf_links(pieces)
         static = topic.endswith(STATIC_TOPIC_SUFFIX)
-
-        def sink_for(parent: str, child: str) -> _LinkStore:
-            key = (parent, child, static)
-            store = self._stores.get(key)
-            if store is None:
-                store = self._stores[key] = _LinkStore(*key)
-            return store
-
-        blocks, lost, rest = decode_tf_links(pieces, sink_for)
         for b in blocks:
             key = (b.parent, b.child, static)
             store = self._stores.get(key)
@@ -466,35 +458,17 @@ class _LinkStore:
         self.t = np.empty(0, np.int64)
         self.v = np.empty((0, 7))  # (capacity, 7): one sample a row
         self.n = 0
-        self._m = 0  # samples reserved, not yet committed
 
     def add(self, t: I64, v: F64) -> None:
         """Append samples ``t`` with values ``v`` (7, m)."""
-        t_out, v_out = self.reserve(t.size)
-        t_out[:] = t
-        v_out[:] = v
-        self.commit(None)
-
-    def reserve(self, m: int) -> tuple[I64, F64]:
-        """Room for ``m`` more samples (cdr_tf.LinkSink), written in place: its views are
-        valid until :meth:`commit`."""
-        end = self.n + m
-        if end > self.t.size:  # no views of the buffers outlive a commit until rows()
+        end = self.n + t.size
+        if end > self.t.size:  # no views of the buffers exist until rows()
             cap = max(end, 2 * self.t.size, 1 << 12)
             self.t.resize(cap, refcheck=False)
             self.v.resize((cap, 7), refcheck=False)
-        self._m = m
-        return self.t[self.n : end], self.v[self.n : end].T
-
-    def commit(self, keep: Bool | None) -> None:
-        a, m = self.n, self._m
-        if keep is None:
-            self.n = a + m
-            return
-        k = int(np.count_nonzero(keep))
-        self.t[a : a + k] = self.t[a : a + m][keep]
-        self.v[a : a + k] = self.v[a : a + m][keep]
-        self.n = a + k
+        self.t[self.n : end] = t
+        self.v[self.n : end] = v.T
+        self.n = end
 
     def rows(self, *, owned: bool) -> LinkRows:
         """The samples so far; the store must not grow afterwards (views of its buffers)."""

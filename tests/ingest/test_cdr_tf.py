@@ -15,7 +15,6 @@ from mcap_ros2.writer import Writer
 from ingest import wellknown as wk
 from ingest.cdr_tf import decode_tf_columnar, decode_tf_links
 from ingest.reader import read_log
-from ingest.resolve import _LinkStore
 from ingest.schema import Role
 
 T0 = 1_765_000_000 * 1_000_000_000
@@ -190,17 +189,6 @@ def test_link_blocks_are_the_columnar_rows_grouped_by_link(tmp_path: Path) -> No
     ]
     table, lost, rest = decode_tf_columnar(pieces, "/tf")
     blocks, lost_b, rest_b = decode_tf_links(pieces)
-    # written straight into each link's store instead: the same samples
-    stores: dict[tuple[str, str], Any] = {}
-    none, lost_s, _ = decode_tf_links(
-        pieces, lambda p, c: stores.setdefault((p, c), _LinkStore(p, c, False))
-    )
-    assert none == [] and lost_s == lost_b
-    for link, store in stores.items():
-        mine = [b for b in blocks if (b.parent, b.child) == link]
-        got = store.rows(owned=False)
-        np.testing.assert_array_equal(got.log_time, np.concatenate([b.log_time for b in mine]))
-        np.testing.assert_array_equal(got.v, np.concatenate([b.v for b in mine], axis=1))
     assert (
         lost_b == lost == {"non-finite coordinates": 2, "orientation is not a unit quaternion": 1}
     )
