@@ -424,19 +424,19 @@ def _flag(degenerate: Bool, reasons: Obj, where: Bool, reason: str) -> None:
 _CHUNK = 8192
 
 
-def _in_chunks(n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
-    """``solve`` over consecutive slices of at most :data:`_CHUNK` parts, joined.
+def _in_chunks(n: int, solve: Callable[[slice], PoseFit], size: int = _CHUNK) -> PoseFit:
+    """``solve`` over consecutive slices of at most ``size`` parts, joined.
 
     Each chunk's arrays are copied into the full-size result while they are still in
     the cache (a join at the end would read every chunk back from memory).
     """
-    if n <= _CHUNK:
+    if n <= size:
         return solve(slice(None))
     joined: dict[str, object] = {}
     planes: dict[str, npt.NDArray[np.generic]] = {}
     texts: dict[str, list[str]] = {"reason": [], "notes": []}
-    for lo in range(0, n, _CHUNK):
-        fit = solve(slice(lo, lo + _CHUNK))
+    for lo in range(0, n, size):
+        fit = solve(slice(lo, lo + size))
         hi = lo + fit.n_parts
         for f in dataclasses.fields(PoseFit):
             value = getattr(fit, f.name)

@@ -56,7 +56,7 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -77,6 +77,7 @@ from correct.solvers.fit import (
     _check_mask,
     _check_points,
     _flag,
+    _in_chunks,
     _locked,
     _no_reasons,
     _quat_planes,
@@ -230,8 +231,7 @@ def lsq_surface(
         # A row of all False leaves that part to identification.
         fixed = np.where(fixed.any(axis=1, keepdims=True), fixed, np.asarray(free)[None, :])
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
-    return _in_chunks_of(
-        _CHUNK,
+    return _in_chunks(
         n,
         lambda sl: _lsq_surface(
             nom[sl],
@@ -246,41 +246,8 @@ def lsq_surface(
             rank_tol,
             max_condition,
         ),
+        size=_CHUNK,
     )
-
-
-def _in_chunks_of(size: int, n: int, solve: Callable[[slice], PoseFit]) -> PoseFit:
-    """:func:`~correct.solvers.fit._in_chunks` with chunks of ``size`` parts: each
-    chunk's planes copied into the full-size result while still in the cache."""
-    if n <= size:
-        return solve(slice(None))
-    joined: dict[str, Any] = {}
-    planes: dict[str, npt.NDArray[np.generic]] = {}
-    texts: dict[str, list[str]] = {"reason": [], "notes": []}
-    for lo in range(0, n, size):
-        fit = solve(slice(lo, lo + size))
-        hi = lo + fit.n_parts
-        for f in dataclasses.fields(PoseFit):
-            value = getattr(fit, f.name)
-            if f.name in texts:
-                texts[f.name].extend(value)
-            elif not isinstance(value, np.ndarray):
-                joined.setdefault(f.name, value)
-            elif f.name in planes or (
-                f.name not in joined and value.ndim > 1 and value.T.flags.c_contiguous
-            ):
-                if f.name not in planes:
-                    planes[f.name] = np.empty((*value.T.shape[:-1], n), dtype=value.dtype)
-                planes[f.name][..., lo:hi] = value.T
-            else:
-                if f.name not in joined:
-                    joined[f.name] = np.empty((n, *value.shape[1:]), dtype=value.dtype)
-                joined[f.name][lo:hi] = value
-    for name, plane in planes.items():
-        joined[name] = plane.T
-    for name, values in texts.items():
-        joined[name] = tuple(values)
-    return PoseFit(**joined)
 
 
 def _start(nom: F64, meas: F64, sig: F64, surf: Bool, used: Bool) -> tuple[F64, F64]:
