@@ -234,20 +234,30 @@ def _gauss_newton_general(
     """
     params = np.zeros((nom.shape[0], 6))
     params[:, :3] = angles
-    idx = [i for i, f in enumerate(free) if f]
+    idx = np.array([i for i, f in enumerate(free) if f])
     singular = np.zeros(nom.shape[0], dtype=bool)
+    # Each part iterates until its own step is below the tolerance, then stops: one
+    # part still moving in the last digits no longer keeps every part of the batch
+    # iterating to the limit (lsq6 + lock pz: 30 iterations of 10,000 parts for what
+    # all but a few finish in 4-6).
+    rows = np.flatnonzero(active)
     for _ in range(iterations):
-        rotation = matrix_from_angles(params[:, 0], params[:, 1], params[:, 2])
-        resid = apply(rotation, params[:, 3:], nom) - meas
-        jac = _jacobian(params[:, :3], nom, free)
-        normal = np.einsum("nkip,nk,nkiq->npq", jac, w, jac)
-        grad = np.einsum("nkip,nk,nki->np", jac, w, resid)
-        inv, singular = _inverse_spd(normal)
-        step = -np.einsum("npq,nq->np", inv, grad)
-        step[singular | ~active] = 0.0
-        params[:, idx] += step
-        if np.all(np.abs(step) <= 1e-14 * (1.0 + np.abs(params[:, idx]))):
+        if rows.size == 0:
             break
+        p = params[rows]
+        rotation = matrix_from_angles(p[:, 0], p[:, 1], p[:, 2])
+        resid = apply(rotation, p[:, 3:], nom[rows]) - meas[rows]
+        jac = _jacobian(p[:, :3], nom[rows], free)
+        normal = np.einsum("nkip,nk,nkiq->npq", jac, w[rows], jac)
+        grad = np.einsum("nkip,nk,nki->np", jac, w[rows], resid)
+        inv, sing = _inverse_spd(normal)
+        singular[rows] = sing
+        step = -np.einsum("npq,nq->np", inv, grad)
+        step[sing] = 0.0
+        moved = p[:, idx] + step
+        params[rows[:, None], idx[None, :]] = moved
+        done = np.all(np.abs(step) <= 1e-14 * (1.0 + np.abs(moved)), axis=1)
+        rows = rows[~done]
     return params[:, :3], params[:, 3:], singular
 
 
