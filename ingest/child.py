@@ -47,9 +47,21 @@ if TYPE_CHECKING:
 AHEAD = 2  # segments the child may read beyond the last one taken
 
 
+# /dev/shm is used only with room for a few segments to spare: a container's default is
+# 64 MiB, less than one segment of a 250 Hz cell (~60 MB of columns).
+_SHM_MIN_FREE = 1 << 30
+
+
 def _spool_root() -> str | None:
+    """``/dev/shm`` where it is writable and has room; else the temporary directory."""
     shm = Path("/dev/shm")
-    return str(shm) if shm.is_dir() and os.access(shm, os.W_OK) else None
+    if not (shm.is_dir() and os.access(shm, os.W_OK)):
+        return None
+    try:
+        st = os.statvfs(shm)
+    except OSError:
+        return None
+    return str(shm) if st.f_bavail * st.f_frsize >= _SHM_MIN_FREE else None
 
 
 def _load(file: str) -> pa.Table:

@@ -63,3 +63,18 @@ def test_a_dead_child_is_said_and_leaves_no_spool(log: Path) -> None:
     with pytest.raises(IngestError, match=r"shift.mcap: the reading process stopped \(exit -9\)"):
         list(segments)
     assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
+
+
+def test_spool_leaves_a_small_shm_alone(log: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A container's /dev/shm (64 MiB) cannot hold a segment: the spool goes to the
+    temporary directory instead, and the segments are the same."""
+    import ingest.child as child
+
+    assert child._spool_root() in ("/dev/shm", None)
+    monkeypatch.setattr(child, "_SHM_MIN_FREE", 1 << 62)
+    assert child._spool_root() is None  # tempfile.mkdtemp(dir=None): the temp directory
+    here = list(LogReader(log, segment_rows=SEGMENT_ROWS).segments())
+    there = list(ChildReader(log, segment_rows=SEGMENT_ROWS).segments())
+    assert len(here) == len(there)
+    for a, b in zip(here, there, strict=True):
+        assert all(b[role].equals(a[role]) for role in a)
