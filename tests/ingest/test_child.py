@@ -78,3 +78,32 @@ def test_spool_leaves_a_small_shm_alone(log: Path, monkeypatch: pytest.MonkeyPat
     assert len(here) == len(there)
     for a, b in zip(here, there, strict=True):
         assert all(b[role].equals(a[role]) for role in a)
+
+
+def test_every_ingest_error_crosses_a_process_boundary() -> None:
+    """The child hands its error over by pickle: each error type, with its own
+    constructor, comes back as itself, message and attributes."""
+    import pickle
+
+    from ingest.errors import (
+        DynamicChainError,
+        FrameConflictError,
+        FrameCycleError,
+        FrameNotConnectedError,
+        MessagePathError,
+        SchemaTreeError,
+    )
+
+    errors = [
+        UnreadableLogError("a.mcap", "not an MCAP file (bad magic)"),
+        FrameNotConnectedError("tool0", "world", [("map", ("map", "odom"))], "is not in any tree"),
+        FrameConflictError("tool0", [("flange", 3), ("wrist", 1)]),
+        FrameCycleError(["a", "b", "a"]),
+        DynamicChainError("world", "fixture", ("base_link", "tool0")),
+        SchemaTreeError("cell/Probe", "recursive"),
+        MessagePathError("point.q", "no field 'q'"),
+    ]
+    for exc in errors:
+        back = pickle.loads(pickle.dumps(exc))
+        assert type(back) is type(exc) and str(back) == str(exc)
+        assert back.__dict__ == exc.__dict__
