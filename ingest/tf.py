@@ -380,28 +380,13 @@ class TfTree:
         last sample before ``before_ns`` of every dynamic link (all samples when None), so
         that interpolation reaches across a cut between two stretches."""
         rows: dict[str, list[object]] = {c: [] for c in _COLUMNS}
-        for (parent, child), link in self._links.items():
-            d = self._data[(parent, child)]
-            if link.kind is LinkKind.STATIC:
-                # Static by its topic stays so; static for being published once here may
-                # be a slow dynamic link: a plain topic lets later samples say which.
-                i = 0
-                topic = "/" + STATIC_TOPIC_SUFFIX if link.published > 1 else "/tf"
-            else:
-                n = (
-                    d.times.size
-                    if before_ns is None
-                    else int(np.searchsorted(d.times, before_ns, side="left"))
-                )
-                if n == 0:
-                    continue
-                i, topic = n - 1, "/tf"
-            rows["log_time_ns"].append(int(d.times[i]))
-            rows["parent_frame"].append(parent)
-            rows["child_frame"].append(child)
+        for part in self.tail_parts(before_ns):
+            rows["log_time_ns"].append(int(part.log_time[0]))
+            rows["parent_frame"].append(part.parent)
+            rows["child_frame"].append(part.child)
             for j, c in enumerate(_VALUES):
-                rows[c].append(float(d.v[j, i]))
-            rows["topic"].append(topic)
+                rows[c].append(float(part.v[j, 0]))
+            rows["topic"].append("/" + STATIC_TOPIC_SUFFIX if part.on_static else "/tf")
         rows["stamp_ns"] = list(rows["log_time_ns"])
         return pa.table(rows, schema=TRANSFORMS_SCHEMA)
 
@@ -411,7 +396,9 @@ class TfTree:
         for (parent, child), link in self._links.items():
             d = self._data[(parent, child)]
             if link.kind is LinkKind.STATIC:
-                i, static = 0, link.published > 1  # as tail() says: see there
+                # Static by its topic stays so; static for being published once here may
+                # be a slow dynamic link: a plain topic lets later samples say which.
+                i, static = 0, link.published > 1
             else:
                 n = (
                     d.times.size

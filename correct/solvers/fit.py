@@ -349,13 +349,7 @@ def _finish(
         singular,
         "pose not determined by the points: the normal matrix is singular",
     )
-    if max_condition is not None:
-        ill = np.flatnonzero(~degenerate & (condition > max_condition))
-        reasons[ill] = [
-            f"ill-conditioned: condition number {c:.3g} of the normal matrix > {max_condition:g}"
-            for c in condition[ill]
-        ]
-        degenerate[ill] = True
+    _gate_condition(degenerate, reasons, condition, max_condition)
     bad = degenerate
     rotation = np.where(bad, np.nan, rotation)
     translation = np.where(bad, np.nan, translation)
@@ -422,6 +416,21 @@ def _flag(degenerate: Bool, reasons: Obj, where: Bool, reason: str) -> None:
 # CPU cache across the few hundred vector operations of a solve, which measured
 # 1.5-1.9x faster than one pass over 100k parts.
 _CHUNK = 8192
+
+
+def _gate_condition(
+    degenerate: Bool, reasons: Obj, condition: F64, max_condition: float | None
+) -> None:
+    """Parts whose condition number is above ``max_condition`` become degenerate, with
+    the reason (in place)."""
+    if max_condition is None:
+        return
+    ill = np.flatnonzero(~degenerate & (condition > max_condition))
+    reasons[ill] = [
+        f"ill-conditioned: condition number {c:.3g} of the normal matrix > {max_condition:g}"
+        for c in condition[ill]
+    ]
+    degenerate[ill] = True
 
 
 def _in_chunks(n: int, solve: Callable[[slice], PoseFit], size: int = _CHUNK) -> PoseFit:

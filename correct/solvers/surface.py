@@ -77,6 +77,7 @@ from correct.solvers.fit import (
     _check_mask,
     _check_points,
     _flag,
+    _gate_condition,
     _in_chunks,
     _locked,
     _no_reasons,
@@ -641,13 +642,7 @@ def _finish(
         )
     condition = np.where(sing_final, np.inf, condition)
     condition = np.where(degenerate, np.nan, condition)
-    if max_condition is not None:
-        ill = np.flatnonzero(~degenerate & (condition > max_condition))
-        reasons[ill] = [
-            f"ill-conditioned: condition number {c:.3g} of the normal matrix > {max_condition:g}"
-            for c in condition[ill]
-        ]
-        degenerate[ill] = True
+    _gate_condition(degenerate, reasons, condition, max_condition)
     return _assemble(st, used, sig, rot, angles, t, solved, free, degenerate, reasons,
                      sigma, condition, quat)  # fmt: skip
 
