@@ -64,7 +64,7 @@ from __future__ import annotations
 
 import json
 import uuid
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -675,6 +675,20 @@ class _Focus:
 # --------------------------------------------------------------------------- writing
 
 
+# The most rows (parts, for rows of parts) one ``send_columns`` call carries. rerun
+# keeps memory of a sent chunk at several times the size of its columns (a flush does
+# not give it back): the 8-hour shift's 394k executed samples sent whole raised the
+# writer's peak by 100 MB, in pieces of 65,536 by 34 MB, of 16,384 by 7 MB. Pieces keep
+# the peak flat with the shift's length and the chunks few (25 an entity there).
+SEND_ROWS = 16_384
+SEND_PARTS = 512
+
+
+def _pieces(rows: I64, step: int) -> Iterator[I64]:
+    for start in range(0, rows.size, step):
+        yield rows[start : start + step]
+
+
 class _Writer:
     """The recording stream plus a count of the rows sent per entity."""
 
@@ -711,13 +725,21 @@ class _Writer:
         """Send part rows ``rows`` columnar: on both timelines where the part has a start
         time, on ``part`` alone otherwise (a null start must not become time 0)."""
         for with_time in (True, False):
-            sel = rows[shift.has_t[rows] == with_time]
-            if sel.size == 0:
-                continue
-            idx = [rr.TimeColumn(TIMELINE_PART, sequence=shift.seq[sel])]
-            if with_time:
-                stamps = shift.start_ns[sel].astype("datetime64[ns]")
-                idx.insert(0, rr.TimeColumn(TIMELINE_TIME, timestamp=stamps))
+            for sel in _pieces(rows[shift.has_t[rows] == with_time], SEND_PARTS):
+                idx = [rr.TimeColumn(TIMELINE_PART, sequence=shift.seq[sel])]
+                if with_time:
+                    stamps = shift.start_ns[sel].astype("datetime64[ns]")
+                    idx.insert(0, rr.TimeColumn(TIMELINE_TIME, timestamp=stamps))
+                self.columns(entity, idx, make(sel), int(sel.size))
+
+    def samples(self, entity: str, s: _Shift, rows: I64, make: Callable[[I64], Any]) -> None:
+        """Send executed-path rows ``rows`` (into ``s.path_*``) on both timelines, in
+        pieces of at most :data:`SEND_ROWS`."""
+        for sel in _pieces(rows, SEND_ROWS):
+            idx = [
+                rr.TimeColumn(TIMELINE_TIME, timestamp=s.path_t_ns[sel].astype("datetime64[ns]")),
+                rr.TimeColumn(TIMELINE_PART, sequence=s.seq[s.path_code[sel]]),
+            ]
             self.columns(entity, idx, make(sel), int(sel.size))
 
 
@@ -861,19 +883,9 @@ def _write_executed(w: _Writer, s: _Shift) -> None:
     kept = s.path_kept
     if kept.size == 0:
         return
-    idx = [
-        rr.TimeColumn(TIMELINE_TIME, timestamp=s.path_t_ns[kept].astype("datetime64[ns]")),
-        rr.TimeColumn(TIMELINE_PART, sequence=s.seq[s.path_code[kept]]),
-    ]
     w.log(TCP, rr.Points3D.from_fields(colors=[_ORANGE], radii=[-4.0]), static=True)
-    w.columns(TCP, idx, rr.Points3D.columns(positions=s.path_xyz[kept]), int(kept.size))
-
-    dev_ok = np.isfinite(s.path_dev[kept])
-    rows = kept[dev_ok]
+    w.samples(TCP, s, kept, lambda sel: rr.Points3D.columns(positions=s.path_xyz[sel]))
+    rows = kept[np.isfinite(s.path_dev[kept])]
     if rows.size:
-        idx_dev = [
-            rr.TimeColumn(TIMELINE_TIME, timestamp=s.path_t_ns[rows].astype("datetime64[ns]")),
-            rr.TimeColumn(TIMELINE_PART, sequence=s.seq[s.path_code[rows]]),
-        ]
         w.log(_DEVIATION, rr.SeriesLines(names="executed − corrected (mm)"), static=True)
-        w.columns(_DEVIATION, idx_dev, rr.Scalars.columns(scalars=s.path_dev[rows]), int(rows.size))
+        w.samples(_DEVIATION, s, rows, lambda sel: rr.Scalars.columns(scalars=s.path_dev[sel]))

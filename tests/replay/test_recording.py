@@ -434,3 +434,39 @@ def test_one_part_gets_the_part_layout(tmp_path: Path, tables: Tables) -> None:
     shift = write_recording(tmp_path / "shift.rrd", **tables.kwargs(), lineage=LINEAGE)
     assert not {"/part/summary", "/part/residual_mm"} & set(shift.entity_paths)
     assert "/world/focus" in shift.entity_paths
+
+
+def _rows(path: Path) -> dict[str, list[str]]:
+    """Every entity's rows (row ids and the wall-clock start time dropped), as sorted
+    reprs: the data, whatever the chunking."""
+    drop = {"rerun.controls.RowId", "RecordingInfo:start_time"}
+    out: dict[str, list[str]] = defaultdict(list)
+    for entity, batches in _batches(path).items():
+        for b in batches:
+            keep = [n for n in b.schema.names if n not in drop]
+            out[entity] += [repr(sorted(r.items())) for r in b.select(keep).to_pylist()]
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def test_rows_sent_in_pieces_hold_the_same_data(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A shift goes to rerun in pieces of at most SEND_ROWS samples and SEND_PARTS parts
+    (rerun's memory for a sent chunk is several times its size: pieces keep the peak
+    flat with the shift's length). Pieces of 3 samples and 2 parts hold exactly the rows
+    of the whole sends, in more chunks."""
+    import replay.recording as rec
+
+    tables = build_tables()
+    whole = _write(tmp_path, tables, max_path_points_per_part=10)
+    (tmp_path / "whole").mkdir()
+    whole_path = whole.path.rename(tmp_path / "whole" / "shift.rrd")
+    monkeypatch.setattr(rec, "SEND_ROWS", 3)
+    monkeypatch.setattr(rec, "SEND_PARTS", 2)
+    pieces = _write(tmp_path, tables, max_path_points_per_part=10)
+    assert pieces.rows == whole.rows
+    assert _rows(pieces.path) == _rows(whole_path)
+    tcp = "/world/robot/tcp"
+    n_whole = len(_batches(whole_path)[tcp])
+    n_pieces = len(_batches(pieces.path)[tcp])
+    assert whole.rows[tcp] > 7 and n_pieces >= n_whole + (whole.rows[tcp] - 1) // 3 - 1
