@@ -8,11 +8,13 @@ minus, ``0`` or a digit 1–9 and digits, an optional fraction and exponent, eac
 least one digit, and for the seven floats also ``NaN``, ``Infinity``, ``-Infinity`` as
 Python's ``json`` reads them; the two integers without fraction or exponent; the frame
 id: bytes up to the closing quote, no escape, no control byte), and the payload must
-end where the last literal does. The kernel also gives the numbers it can make exactly
-(integers of up to 18 digits, floats by Clinger's fast path: the value Python's
-correctly rounded ``float`` gives); the others are parsed by Arrow where they lie (one
-string array over the chunk buffer, 20 segments a message: each value, then the bytes
-up to the next; correctly rounded too). An integer ``-0`` is 0, not -0.0. Frame ids are
+end where the last literal does. The kernel also gives the numbers it can make exactly:
+integers of up to 18 digits, and floats of up to 19 significant digits, by Clinger's fast
+path or else by the Eisel-Lemire algorithm (both the value Python's correctly rounded
+``float`` gives); the others (more digits, ``NaN`` and the infinities, the rare numbers
+Eisel-Lemire cannot decide) are parsed by Arrow where they lie (one string array over the
+chunk buffer, 20 segments a message: each value, then the bytes up to the next;
+correctly rounded too). An integer ``-0`` is 0, not -0.0. Frame ids are
 checked as UTF-8. Whatever is not regular is left to the caller.
 
 The kernel is compiled with numba (cached on disk); without numba, :func:`kernel` is
@@ -40,6 +42,101 @@ _SEGS = 2 * _NV  # a message's segments: value 0, bytes to value 1, …, value 9
 
 Kernel = Callable[..., int]
 
+# Eisel-Lemire (as in fast_float and Rust's core::num::dec2flt): the double nearest
+# w * 10**q from the leading 128 bits of 5**q. The constants typed, so that the compiled
+# kernel's integer arithmetic stays in uint64 (numba would take a uint64 mixed with an
+# int64 to float64).
+_ZERO, _ONE, _TEN = np.uint64(0), np.uint64(1), np.uint64(10)
+_MAX64 = np.uint64(2**64 - 1)
+_LO32 = np.uint64(2**32 - 1)
+_S32 = np.uint64(32)
+_THREE = np.uint64(3)
+_LOW9 = np.uint64(2**9 - 1)  # the product's bits below the 55 the rounding needs
+_TWO53 = np.uint64(2**53)
+_HIDDEN = np.uint64(2**52)
+_SIGN = np.uint64(2**63)
+_INF_BITS = np.uint64(0x7FF << 52)
+_Q_MIN, _Q_MAX = -342, 308  # below: 0 for every w < 2**64; above: infinity
+
+
+def _pow5_table() -> npt.NDArray[np.uint64]:
+    """For q in -342…308, the leading 128 bits of 5**q (truncated; for q < 0 those of
+    2**b / 5**-q, the floor plus one), high word first: fast_float's table, from
+    Python's exact integers."""
+    words = []
+    for q in range(_Q_MIN, _Q_MAX + 1):
+        if q < 0:
+            p = 5**-q
+            z = p.bit_length()
+            c = (1 << (z + 127 if q >= -27 else 2 * z + 128)) // p + 1
+            c >>= max(0, c.bit_length() - 128)
+        else:
+            c = 5**q
+            c <<= max(0, 128 - c.bit_length())
+            c >>= max(0, c.bit_length() - 128)
+        words += [c >> 64, c & (2**64 - 1)]
+    return np.asarray(words, dtype=np.uint64)
+
+
+_POW5 = _pow5_table()
+
+
+def _mul128(a: np.uint64, b: np.uint64) -> tuple[np.uint64, np.uint64]:
+    """The 128-bit product of two 64-bit words (high, low), from 32-bit halves (no
+    partial sum overflows)."""
+    a0, a1, b0, b1 = a & _LO32, a >> _S32, b & _LO32, b >> _S32
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    mid = (p00 >> _S32) + (p01 & _LO32) + (p10 & _LO32)
+    lo = ((mid & _LO32) << _S32) | (p00 & _LO32)
+    hi = p11 + (p01 >> _S32) + (p10 >> _S32) + (mid >> _S32)
+    return hi, lo
+
+
+def _lemire(w: np.uint64, q: int, pow5: npt.NDArray[np.uint64]) -> tuple[bool, np.uint64]:
+    """The bits of the double nearest ``w * 10**q`` (``w`` < 2**64, ties to even), and
+    whether the algorithm could decide: when the truncated product leaves the rounding
+    open (its low word all ones outside ``5**q`` exact, q in -27…55), False and the
+    caller parses the text the slow way. Plain Python as well as the kernel's callee."""
+    if w == _ZERO or q < _Q_MIN:
+        return True, _ZERO
+    if q > _Q_MAX:
+        return True, _INF_BITS
+    lz = 0  # normalise: the top bit set
+    for k in (32, 16, 8, 4, 2, 1):
+        if (w >> np.uint64(64 - k)) == _ZERO:
+            w = w << np.uint64(k)
+            lz += k
+    at = 2 * (q - _Q_MIN)
+    hi, lo = _mul128(w, pow5[at])
+    if (hi & _LOW9) == _LOW9:  # the bits that decide may carry in from the low word
+        hi2, _ = _mul128(w, pow5[at + 1])
+        if hi2 > _MAX64 - lo:
+            lo = hi2 - (_MAX64 - lo) - _ONE
+            hi = hi + _ONE
+        else:
+            lo = lo + hi2
+    if lo == _MAX64 and not -27 <= q <= 55:
+        return False, _ZERO
+    upper = np.int64(hi >> np.uint64(63))
+    shift = np.uint64(9 + upper)
+    mant = hi >> shift
+    power2 = ((217706 * q) >> 16) + 63 + upper - lz + 1023
+    if power2 <= 0:  # subnormal (or 0)
+        if 1 - power2 >= 64:
+            return True, _ZERO
+        mant = mant >> np.uint64(1 - power2)
+        mant = (mant + (mant & _ONE)) >> _ONE
+        return True, mant  # 2**52 after rounding up: the smallest normal's bits
+    if lo <= _ONE and -4 <= q <= 23 and (mant & _THREE) == _ONE and (mant << shift) == hi:
+        mant = mant ^ _ONE  # exactly halfway, the lower neighbour even: round down
+    mant = (mant + (mant & _ONE)) >> _ONE
+    if mant >= _TWO53:
+        mant = _HIDDEN
+        power2 += 1
+    if power2 >= 0x7FF:
+        return True, _INF_BITS
+    return True, (np.uint64(power2) << np.uint64(52)) | (mant ^ _HIDDEN)
+
 
 def _spans(
     buf: U8,
@@ -54,12 +151,14 @@ def _spans(
     kinds: I64,
     column: I64,
     pow10: F64,
+    pow5: npt.NDArray[np.uint64],
     vstart: I64,
     width: I64,
     ok: Mask,
     slow: Mask,
     ints: I64,
     floats: F64,
+    fbits: npt.NDArray[np.uint64],
 ) -> int:
     """For each payload ``first`` to ``stop``: whether it is regular (``ok``), where each
     value starts and how wide it is (``vstart``, ``width``: (n, 10), byte order), and the
@@ -71,10 +170,12 @@ def _spans(
     640 at least), where Arrow would give inf.
 
     Exact here: an integer of up to 18 digits; a float whose digits (leading zeros
-    dropped) make an integer M < 2**53 and whose power of ten E has ``|E| <= 22``, M and
-    10**|E| are then exact doubles and one multiplication or division rounds once, as
-    Python's correctly rounded ``float`` (Clinger's fast path). An integer ``-0`` is 0 and
-    +0.0, as ``json`` reads it.
+    dropped) are at most 19, an integer M < 10**19 with a power of ten E: when M < 2**53
+    and ``|E| <= 22``, M and 10**|E| are exact doubles and one multiplication or
+    division rounds once (Clinger's fast path), else :func:`_lemire` (``pow5``); both
+    give Python's correctly rounded ``float``. ``fbits`` is ``floats`` as uint64 words
+    (Eisel-Lemire's results are bits). An integer ``-0`` is 0 and +0.0, as ``json``
+    reads it.
 
     ``buf64`` and ``lits64`` are the 8-byte words at every byte offset of ``buf`` and
     ``lits`` (:func:`_words`). Plain Python (the kernel's source, compiled by
@@ -124,16 +225,18 @@ def _spans(
             neg = q < e and buf[q] == 45  # '-'
             if neg:
                 q += 1
-            m = 0  # the significant digits, while there are at most 18
-            nd = 0
-            exp10 = 0
+            m = _ZERO  # the first 19 significant digits, exactly (below 10**19 < 2**64)
+            nd = 0  # significant digits, all of them
+            exp10 = 0  # the value is m * 10**exp10 while nd <= 19
             special = False
             if q < e and buf[q] == 48:  # '0'
                 q += 1
             elif q < e and 49 <= buf[q] <= 57:
                 while q < e and 48 <= buf[q] <= 57:
                     if nd < 19:
-                        m = 10 * m + (int(buf[q]) - 48)
+                        m = m * _TEN + np.uint64(int(buf[q]) - 48)
+                    else:
+                        exp10 += 1
                     nd += 1
                     q += 1
             elif (  # 'NaN' (not '-NaN'), 'Infinity', '-Infinity': floats only, by Arrow
@@ -171,12 +274,13 @@ def _spans(
                     break
                 while q < e and 48 <= buf[q] <= 57:
                     d = int(buf[q]) - 48
-                    if nd or d:  # leading zeros are not significant
-                        if nd < 19:
-                            m = 10 * m + d
-                        nd += 1
-                    if nd < 19:
+                    if nd == 0 and d == 0:  # a leading zero: not significant
                         exp10 -= 1
+                    else:
+                        if nd < 19:
+                            m = m * _TEN + np.uint64(d)
+                            exp10 -= 1
+                        nd += 1
                     q += 1
                 integer = False
             if not special and q < e and (buf[q] == 101 or buf[q] == 69):  # 'e', 'E'
@@ -203,17 +307,24 @@ def _spans(
             c = column[j]
             if kind == _INT:
                 if nd <= 18:
-                    ints[i, c] = -m if neg else m
+                    ints[i, c] = -np.int64(m) if neg else np.int64(m)
                 else:
                     slow[i, j] = True
                     n_slow += 1
-            elif not special and nd <= 18 and m <= 9007199254740992 and -22 <= exp10 <= 22:
-                v = float(m)
-                v = v * pow10[exp10] if exp10 >= 0 else v / pow10[-exp10]
-                floats[c, i] = -v if neg and not (integer and m == 0) else v
-            else:
+            elif special or nd > 19:
                 slow[i, j] = True
                 n_slow += 1
+            elif m <= _TWO53 and -22 <= exp10 <= 22:  # Clinger's fast path
+                v = float(m)
+                v = v * pow10[exp10] if exp10 >= 0 else v / pow10[-exp10]
+                floats[c, i] = -v if neg and not (integer and m == _ZERO) else v
+            else:
+                exact, bits = _lemire(m, exp10, pow5)
+                if exact:
+                    fbits[c, i] = bits | _SIGN if neg else bits
+                else:
+                    slow[i, j] = True
+                    n_slow += 1
             vstart[i, j] = p
             width[i, j] = q - p
             p = q
@@ -229,6 +340,10 @@ def kernel() -> Kernel | None:
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency; a platform without it
         return None
+    from numba.extending import register_jitable
+
+    for callee in (_mul128, _lemire):  # compiled where the kernel calls them
+        register_jitable(callee)
     return cast(Kernel, numba.njit(nogil=True, cache=True, boundscheck=False)(_spans))
 
 
@@ -304,7 +419,9 @@ def _run(run: Kernel, buf: U8, starts: I64, lengths: I64, shape: _Shape) -> _Spa
         shape.kinds,
         shape.column,
         _POW10,
+        _POW5,
         *out[:6],
+        out.floats.view(np.uint64),
     )
     return out._replace(n_slow=n_slow)
 
