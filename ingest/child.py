@@ -24,6 +24,7 @@ each time it takes a segment; the child answers on stdout with pickles:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import pickle
 import shutil
@@ -38,7 +39,7 @@ import pyarrow as pa
 
 from ingest.errors import IngestError
 from ingest.pandas_probe import pandas_withheld
-from ingest.reader import FileReport, LogReader
+from ingest.reader import FileReport, LogReader, sha256_of
 from ingest.schema import Role
 
 if TYPE_CHECKING:
@@ -74,7 +75,12 @@ def _load(file: str) -> pa.Table:
 
 
 class ChildReader:
-    """LogReader's segments, read by a child process (see the module docstring)."""
+    """LogReader's segments, read by a child process (see the module docstring).
+
+    The child starts at once, before this process hashes the log (half a second for
+    an 8-hour shift): it reads while the digest is computed here, and its report gets
+    the digest when it is handed over. Call :meth:`segments` once, or :meth:`close`.
+    """
 
     def __init__(
         self,
@@ -85,40 +91,50 @@ class ChildReader:
         sha256: str | None = None,
         ahead: int = AHEAD,
     ) -> None:
-        # The same checks and digest as a LogReader here, before any child starts.
-        local = LogReader(path, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+        # The same checks as a LogReader here, before any child starts (its digest is
+        # not needed to read: "" until it is known).
+        local = LogReader(path, segment_rows=segment_rows, mapping=mapping, sha256=sha256 or "")
         self.path = local.path
-        self.sha256 = local.sha256
-        self._job = {
+        self.report: FileReport | None = None
+        self.n_segments = 0
+        self._spool = tempfile.mkdtemp(prefix="posetrail-segments-", dir=_spool_root())
+        self._errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed by close())
+        self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
+            [sys.executable, "-m", "ingest.child"],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            stderr=self._errors,
+        )
+        job = {
             "path": str(local.path),
             "segment_rows": segment_rows,
             "mapping": local.mapping,
             "sha256": local.sha256,
             "ahead": ahead,
+            "spool": self._spool,
         }
-        self.report: FileReport | None = None
-        self.n_segments = 0
+        try:
+            assert self._proc.stdin is not None
+            pickle.dump(job, self._proc.stdin)
+            self._proc.stdin.flush()
+            self.sha256 = sha256 if sha256 is not None else sha256_of(local.path)
+        except BaseException:
+            self.close()
+            raise
 
     def segments(self) -> Iterator[dict[Role, pa.Table]]:
-        spool = tempfile.mkdtemp(prefix="posetrail-segments-", dir=_spool_root())
-        errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed in the finally)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "ingest.child"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=errors,
-        )
+        proc = self._proc
+        if proc is None:
+            raise RuntimeError("ChildReader.segments() called twice, or after close()")
         assert proc.stdin is not None and proc.stdout is not None
         try:
-            pickle.dump({**self._job, "spool": spool}, proc.stdin)
-            proc.stdin.flush()
             while True:
                 try:
                     message = pickle.load(proc.stdout)
                 except EOFError:
                     proc.wait()
-                    errors.seek(0)
-                    tail = errors.read().decode(errors="replace").strip()[-2000:]
+                    self._errors.seek(0)
+                    tail = self._errors.read().decode(errors="replace").strip()[-2000:]
                     raise IngestError(
                         f"{self.path}: the reading process stopped (exit {proc.returncode})"
                         + (f": {tail}" if tail else "")
@@ -133,19 +149,33 @@ class ChildReader:
                     except BrokenPipeError:
                         pass  # the child is gone: the next load says why
                 elif message[0] == "done":
-                    self.report, self.n_segments = message[1], message[2]
+                    report: FileReport = message[1]
+                    self.report = dataclasses.replace(report, source_sha256=self.sha256)
+                    self.n_segments = message[2]
                     return
                 else:
                     raise message[1]
         finally:
-            if proc.poll() is None:
-                proc.kill()
-            for pipe in (proc.stdin, proc.stdout):
+            self.close()
+
+    def close(self) -> None:
+        """Stop the child (if it still runs) and remove its spool; idempotent."""
+        proc, self._proc = self._proc, None
+        if proc is None:
+            return
+        if proc.poll() is None:
+            proc.kill()
+        for pipe in (proc.stdin, proc.stdout):
+            if pipe is not None:
                 with contextlib.suppress(BrokenPipeError):
                     pipe.close()
-            proc.wait()
-            errors.close()
-            shutil.rmtree(spool, ignore_errors=True)
+        proc.wait()
+        self._errors.close()
+        shutil.rmtree(self._spool, ignore_errors=True)
+
+    def __del__(self) -> None:  # a reader dropped unread (the run failed before it)
+        with contextlib.suppress(Exception):
+            self.close()
 
 
 def _send(stdout: IO[bytes], message: tuple[Any, ...]) -> None:

@@ -242,134 +242,138 @@ def process_log(
 
     display_schema = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
     reader = _reader(source, segment_rows, mapping, source_sha256, workers)
-    sha = reader.sha256
-    chash = config_hash(config)
-    name = source_file if source_file is not None else str(source)
-    provenance = Provenance(name, sha, __version__, chash)
-    meta = {
-        "posetrail_version": __version__,
-        "config_hash": chash,
-        "source_file": name,
-        "source_sha256": sha,
-    }
-    store = open_store(out_dir)
-    rrd: Path | None = None
-    # With spare cores, segment k is corrected and written on a background thread
-    # while this one reads segment k + 1. The segments are the same (cut by the
-    # reader) and the transaction gets the same tables in the same order, from one
-    # thread at a time, so the store holds the same bytes as with ``workers=1``.
-    with store.transaction(
-        sha,
-        metadata=meta,
-        kind=KIND_RUN,
-        config_hash=chash,
-        run_key=run_key,
-        skip_if_current=skip_if_current,
-    ) as tx:
-        state: dict[Role, list[pa.Table]] = {Role.PROGRAM: [], Role.TRANSFORM: []}
-        kept: dict[str, list[pa.Table]] = {"parts": [], "features": [], "programs": []}
-        display: list[pa.Table] = []
-        resolved: list[pa.Table] = []
-        warnings: list[str] = []
-        seq0 = [0]
+    try:
+        sha = reader.sha256
+        chash = config_hash(config)
+        name = source_file if source_file is not None else str(source)
+        provenance = Provenance(name, sha, __version__, chash)
+        meta = {
+            "posetrail_version": __version__,
+            "config_hash": chash,
+            "source_file": name,
+            "source_sha256": sha,
+        }
+        store = open_store(out_dir)
+        rrd: Path | None = None
+        # With spare cores, segment k is corrected and written on a background thread
+        # while this one reads segment k + 1. The segments are the same (cut by the
+        # reader) and the transaction gets the same tables in the same order, from one
+        # thread at a time, so the store holds the same bytes as with ``workers=1``.
+        with store.transaction(
+            sha,
+            metadata=meta,
+            kind=KIND_RUN,
+            config_hash=chash,
+            run_key=run_key,
+            skip_if_current=skip_if_current,
+        ) as tx:
+            state: dict[Role, list[pa.Table]] = {Role.PROGRAM: [], Role.TRANSFORM: []}
+            kept: dict[str, list[pa.Table]] = {"parts": [], "features": [], "programs": []}
+            display: list[pa.Table] = []
+            resolved: list[pa.Table] = []
+            warnings: list[str] = []
+            seq0 = [0]
 
-        def correct_segment(tables: dict[Role, pa.Table]) -> pa.Table:
-            """Correct one segment, keep its per-part tables; its executed path."""
-            if extra_programs is not None:  # nominal programs from RAPID / KRL files
-                tables, got = merge_programs(tables, extra_programs, provenance)
-                resolved.append(got)
-            result = correct_log(tables, provenance, config)
-            del tables
-            for dataset, pieces in kept.items():
-                pieces.append(_shift_seq(getattr(result, dataset), seq0[0]))
-            path = _shift_seq(result.path, seq0[0])
-            if recording:
-                display.append(_decimate(path, DISPLAY_POINTS_PER_PART))
-            warnings.extend(result.warnings)
-            seq0[0] += result.parts.num_rows
-            return path
+            def correct_segment(tables: dict[Role, pa.Table]) -> pa.Table:
+                """Correct one segment, keep its per-part tables; its executed path."""
+                if extra_programs is not None:  # nominal programs from RAPID / KRL files
+                    tables, got = merge_programs(tables, extra_programs, provenance)
+                    resolved.append(got)
+                result = correct_log(tables, provenance, config)
+                del tables
+                for dataset, pieces in kept.items():
+                    pieces.append(_shift_seq(getattr(result, dataset), seq0[0]))
+                path = _shift_seq(result.path, seq0[0])
+                if recording:
+                    display.append(_decimate(path, DISPLAY_POINTS_PER_PART))
+                warnings.extend(result.warnings)
+                seq0[0] += result.parts.num_rows
+                return path
 
-        def write_segment(k: int, path: pa.Table) -> None:
-            tx.add_table("path", path, parts=kept["parts"][k], piece=k)
+            def write_segment(k: int, path: pa.Table) -> None:
+                tx.add_table("path", path, parts=kept["parts"][k], piece=k)
 
-        def prepared() -> Iterator[dict[Role, pa.Table]]:
-            for segment in reader.segments():
-                tables = dict(segment)
-                for role, seen in state.items():  # programs and calibrations stay in force
-                    seen.append(segment[role])
-                    tables[role] = pa.concat_tables(seen)
-                del segment
-                yield tables
-                del tables  # before the next segment is read
+            def prepared() -> Iterator[dict[Role, pa.Table]]:
+                for segment in reader.segments():
+                    tables = dict(segment)
+                    for role, seen in state.items():  # programs and calibrations stay in force
+                        seen.append(segment[role])
+                        tables[role] = pa.concat_tables(seen)
+                    del segment
+                    yield tables
+                    del tables  # before the next segment is read
 
-        # With a spare core the recording is written by a child process that imports
-        # rerun now, while this one reads, and encodes the recording while this one
-        # writes the last Parquet files.
-        recorder = None
-        if recording and workers > 1:
-            recorder = RecordingWorker.start(
-                warm_up={
-                    "parts": out.PARTS,
-                    "features": out.FEATURES,
-                    "programs": out.PROGRAMS,
-                    "path_samples": display_schema,
-                }
-            )
-        try:
-            _one_in_flight(
-                prepared(),
-                lambda k, tables: write_segment(k, correct_segment(tables)),
-                background=workers > 1,
-            )
-            report = reader.report
-            assert report is not None
-            combined = CorrectResult(
-                parts=_concat(kept["parts"], out.PARTS),
-                features=_concat(kept["features"], out.FEATURES),
-                programs=_concat(kept["programs"], out.PROGRAMS),
-                path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
-                warnings=tuple(warnings),
-            )
-            if recording:
-                stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
-                rel = f"recordings/{stem}-{sha[:12]}.rrd"
-                scratch = tx.scratch_path(rel)
-                job = dict(
-                    parts=combined.parts,
-                    features=combined.features,
-                    programs=combined.programs,
-                    path_samples=combined.path,
-                    lineage={
-                        **meta,
-                        "configuration": json.dumps(_config_dict(config), sort_keys=True),
-                    },
-                    recording_id=f"{sha[:16]}-{chash}",
-                    max_path_points_per_part=DISPLAY_POINTS_PER_PART,
+            # With a spare core the recording is written by a child process that imports
+            # rerun now, while this one reads, and encodes the recording while this one
+            # writes the last Parquet files.
+            recorder = None
+            if recording and workers > 1:
+                recorder = RecordingWorker.start(
+                    warm_up={
+                        "parts": out.PARTS,
+                        "features": out.FEATURES,
+                        "programs": out.PROGRAMS,
+                        "path_samples": display_schema,
+                    }
                 )
-                if recorder is not None:
-                    recorder.send(scratch, **job)
-            for dataset in ("parts", "features", "programs"):
-                tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
-            files, topics = report_tables([report], __version__)
-            tx.add_table("ingest", files)
-            tx.add_table("ingest_topics", topics)
-            if resolved:
-                tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
-            if recording:
-                if recorder is not None:
-                    recorder.wait()
-                else:
-                    # Here, not at the top: rerun takes ~0.5 s to import, a run without
-                    # a recording need not pay it.
-                    from replay import write_recording
+            try:
+                _one_in_flight(
+                    prepared(),
+                    lambda k, tables: write_segment(k, correct_segment(tables)),
+                    background=workers > 1,
+                )
+                report = reader.report
+                assert report is not None
+                combined = CorrectResult(
+                    parts=_concat(kept["parts"], out.PARTS),
+                    features=_concat(kept["features"], out.FEATURES),
+                    programs=_concat(kept["programs"], out.PROGRAMS),
+                    path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
+                    warnings=tuple(warnings),
+                )
+                if recording:
+                    stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
+                    rel = f"recordings/{stem}-{sha[:12]}.rrd"
+                    scratch = tx.scratch_path(rel)
+                    job = dict(
+                        parts=combined.parts,
+                        features=combined.features,
+                        programs=combined.programs,
+                        path_samples=combined.path,
+                        lineage={
+                            **meta,
+                            "configuration": json.dumps(_config_dict(config), sort_keys=True),
+                        },
+                        recording_id=f"{sha[:16]}-{chash}",
+                        max_path_points_per_part=DISPLAY_POINTS_PER_PART,
+                    )
+                    if recorder is not None:
+                        recorder.send(scratch, **job)
+                for dataset in ("parts", "features", "programs"):
+                    tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
+                files, topics = report_tables([report], __version__)
+                tx.add_table("ingest", files)
+                tx.add_table("ingest_topics", topics)
+                if resolved:
+                    tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
+                if recording:
+                    if recorder is not None:
+                        recorder.wait()
+                    else:
+                        # Here, not at the top: rerun takes ~0.5 s to import, a run without
+                        # a recording need not pay it.
+                        from replay import write_recording
 
-                    write_recording(scratch, **job)  # type: ignore[arg-type]
-                tx.add_file(rel, scratch)
-                rrd = store.local_path(rel) if store.local else None
-        finally:
-            if recorder is not None:
-                recorder.close()
-    return LogOutcome(source, report, combined, rrd, _status_counts(combined.parts))
+                        write_recording(scratch, **job)  # type: ignore[arg-type]
+                    tx.add_file(rel, scratch)
+                    rrd = store.local_path(rel) if store.local else None
+            finally:
+                if recorder is not None:
+                    recorder.close()
+        return LogOutcome(source, report, combined, rrd, _status_counts(combined.parts))
+    finally:
+        if not isinstance(reader, LogReader):
+            reader.close()  # a run that failed before reading: no child left behind
 
 
 def _unique_rows(tables: list[pa.Table]) -> pa.Table:

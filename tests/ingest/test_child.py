@@ -65,6 +65,25 @@ def test_a_dead_child_is_said_and_leaves_no_spool(log: Path) -> None:
     assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
 
 
+def test_the_child_reads_while_the_log_is_hashed_and_close_stops_it(log: Path) -> None:
+    """The child starts before the digest is computed here (it reads meanwhile); a
+    reader closed unread (the run failed before reading) leaves no child and no spool."""
+    before = set(Path("/dev/shm").glob("posetrail-segments-*"))
+    reader = ChildReader(log, segment_rows=SEGMENT_ROWS)
+    assert reader.sha256 == LogReader(log).sha256
+    assert len(_children()) == 1  # running as soon as the reader exists
+    reader.close()
+    reader.close()  # idempotent
+    assert _children() == []
+    assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
+    with pytest.raises(RuntimeError, match="after close"):
+        next(reader.segments())
+    given = ChildReader(log, segment_rows=SEGMENT_ROWS, sha256="ab" * 32)  # not hashed again
+    list(given.segments())
+    assert given.sha256 == "ab" * 32 and given.report is not None
+    assert given.report.source_sha256 == "ab" * 32 and _children() == []
+
+
 def test_spool_leaves_a_small_shm_alone(log: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """A container's /dev/shm (64 MiB) cannot hold a segment: the spool goes to the
     temporary directory instead, and the segments are the same."""
