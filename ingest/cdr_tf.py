@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import struct
 from collections import Counter
-from typing import Final, NamedTuple
+from collections.abc import Callable
+from typing import Final, NamedTuple, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -32,8 +33,9 @@ from . import wellknown as wk
 from .arrowbuild import empty_table, numbers, strings_of
 from .fastscan import gather_rows
 from .schema import SCHEMAS, Role
+from .tf import clean_quaternions
 
-__all__ = ["LinkBlock", "decode_tf_columnar", "decode_tf_links"]
+__all__ = ["Layouts", "LinkBlock", "LinkSink", "decode_tf_columnar", "decode_tf_links"]
 
 U8 = npt.NDArray[np.uint8]
 U64 = npt.NDArray[np.uint64]
@@ -46,6 +48,7 @@ MAX_ODD: Final = 16  # irregular messages looked at before the rest goes per mes
 _HEAD: Final = 4  # encapsulation header
 _NS: Final = 1_000_000_000
 _UNIT_TOL: Final = 1e-3
+_ALL: Final = (1 << 64) - 1  # a word whose every byte is checked
 
 
 Link = tuple[str, str]
@@ -149,7 +152,8 @@ def _fits(rows: U8, words: _Words) -> Bool:
     r64 = rows.view("<u8")
     ok = np.ones(rows.shape[0], bool)
     for col, mask, want in zip(words.cols, words.mask, words.want, strict=True):
-        ok &= (r64[:, col] & np.uint64(mask)) == np.uint64(want)
+        word = r64[:, col] if mask == _ALL else r64[:, col] & np.uint64(mask)
+        ok &= word == np.uint64(want)
     return ok
 
 
@@ -161,25 +165,52 @@ class _Found(NamedTuple):
     rows: U8  # (len(hit), width) CDR bodies
 
 
-def _layouts(piece: Piece) -> tuple[list[_Found], I64]:
+class Layouts:
+    """The layouts already found on one channel, by payload size: a later piece's
+    message that matches one (encapsulation header, counts and names) is not parsed
+    again. Which messages fit which layout is decided as without it."""
+
+    def __init__(self) -> None:
+        self._by_size: dict[int, list[tuple[_Layout, _Words]]] = {}
+
+    def of(self, payload: bytes) -> tuple[_Layout, _Words] | None:
+        """``payload``'s layout and its words, or None when it has none."""
+        for known in self._by_size.get(len(payload), ()):
+            if payload[:2] == b"\x00\x01" and all(
+                payload[off : off + len(want)] == want for off, want in known[0].check
+            ):
+                return known
+        layout = _layout(payload)
+        if layout is None:
+            return None
+        got = (layout, _words(layout))
+        same = self._by_size.setdefault(layout.size, [])
+        if len(same) < MAX_LAYOUTS:
+            same.append(got)
+        return got
+
+
+def _layouts(piece: Piece, known: Layouts | None = None) -> tuple[list[_Found], I64]:
     """The layouts of a piece's messages, and the messages no layout describes (for the
     per-message decoder)."""
     buf, starts, lengths, _ = piece
+    known = Layouts() if known is None else known
     todo = np.ones(starts.size, bool)
     odd: list[int] = []
     found: list[_Found] = []
+    left = np.arange(starts.size)
     for _ in range(MAX_LAYOUTS + MAX_ODD):
-        left = np.flatnonzero(todo)
         if left.size == 0:
             break
         i = int(left[0])
-        layout = _layout(buf[starts[i] : starts[i] + lengths[i]].tobytes())
-        if layout is None:
+        got = known.of(buf[starts[i] : starts[i] + lengths[i]].tobytes())
+        if got is None:
             odd.append(i)
             todo[i] = False
+            left = left[1:]
             continue
+        layout, words = got
         same = left[lengths[left] == layout.size]
-        words = _words(layout)
         rows = _body_rows(buf, starts[same], layout, words)  # one gather per layout
         fits = _fits(rows, words)
         if fits.all():
@@ -188,7 +219,10 @@ def _layouts(piece: Piece) -> tuple[list[_Found], I64]:
             hit, rows = same[fits], rows[fits]
         found.append(_Found(layout, hit, rows))
         todo[hit] = False
-    rest = np.concatenate([np.asarray(odd, np.int64), np.flatnonzero(todo)])
+        left = left[todo[left]]
+    if not odd and left.size == 0:
+        return found, left
+    rest = np.concatenate([np.asarray(odd, np.int64), left])
     return found, np.sort(rest)
 
 
@@ -299,46 +333,86 @@ class LinkBlock(NamedTuple):
     v: F64  # (7, m): x y z (mm), qw qx qy qz (normalised), each row contiguous
 
 
+class LinkSink(Protocol):
+    """Where one link's samples are written as they are decoded (``ingest.resolve``)."""
+
+    def reserve(self, m: int) -> tuple[I64, F64]:
+        """Room for ``m`` samples after those reserved before: their log times (m,) and
+        values (7, m), to be filled before the next reservation."""
+        ...
+
+    def commit(self, m: int, keep: Bool | None) -> None:
+        """The oldest reservation (``m`` samples) is written; ``keep`` those kept (None:
+        all)."""
+        ...
+
+
+def _slot(f64: F64, b: int, v: F64) -> tuple[Bool, Bool]:
+    """One transform slot's values into ``v`` (7, m): metres to mm, the quaternion
+    normalised; which messages fail (non-finite or non-unit), and which are finite."""
+    for k in range(3):
+        np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
+    qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
+    norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+    for k, col in enumerate((qw, qx, qy, qz)):
+        np.divide(col, norm, out=v[3 + k])
+    finite = np.isfinite(v[0]) & np.isfinite(v[1]) & np.isfinite(v[2])
+    fail = ~(finite & (np.abs(norm - 1.0) <= _UNIT_TOL))
+    return fail, finite
+
+
 def decode_tf_links(
     pieces: list[Piece] | tuple[Piece, ...],
+    sink_for: Callable[[str, str], LinkSink] | None = None,
+    known: Layouts | None = None,
 ) -> tuple[list[LinkBlock], Counter[str], list[Piece]]:
     """:func:`decode_tf_columnar` for a TF tree alone (``ingest.tf.TfTree.from_parts``):
     each link's samples as they sit in the messages of a layout, with no TRANSFORMS
     table and no regrouping by link afterwards. The same messages are decoded, lost
-    (with the same reasons) or left to the per-message decoder."""
+    (with the same reasons) or left to the per-message decoder.
+
+    With ``sink_for`` the samples are written straight into each link's sink instead
+    (in the order the blocks would come), their quaternions cleaned once more as the
+    tree cleans them (``ingest.tf.clean_quaternions``, while they are in cache), and no
+    blocks come back. ``known``: the channel's layouts so far."""
     blocks: list[LinkBlock] = []
     rest: list[Piece] = []
     lost: Counter[str] = Counter()
     for piece in pieces:
-        found, left = _layouts(piece)
+        found, left = _layouts(piece, known)
         log_times = piece[3]
         for f in found:
             f64 = f.rows.view("<f8")
+            m = f.hit.size
             slots = []
-            bad = np.zeros(f.hit.size, bool)
-            non_finite = np.zeros(f.hit.size, bool)
-            for v_at in f.layout.values_at:
-                b = (v_at - _HEAD) // 8  # CDR alignment: in place
-                v = np.empty((7, f.hit.size))
-                for k in range(3):
-                    np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
-                qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
-                norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-                for k, col in enumerate((qw, qx, qy, qz)):
-                    np.divide(col, norm, out=v[3 + k])
-                finite = np.asarray(np.isfinite(v[:3]).all(axis=0), bool)
-                fail = ~(finite & (np.abs(norm - 1.0) <= _UNIT_TOL))
+            bad = np.zeros(m, bool)
+            non_finite = np.zeros(m, bool)
+            sinks = None if sink_for is None else [sink_for(p, c) for p, c in f.layout.links]
+            for j, v_at in enumerate(f.layout.values_at):
+                if sinks is not None:
+                    t_out, v = sinks[j].reserve(m)
+                    np.take(log_times, f.hit, out=t_out)
+                else:
+                    v = np.empty((7, m))
+                fail, finite = _slot(f64, (v_at - _HEAD) // 8, v)  # CDR alignment: in place
+                if sinks is not None:
+                    clean_quaternions(v)
                 if fail.any():  # the message's first failing transform gives its reason
                     first = fail & ~bad
                     non_finite[first] = ~finite[first]
                     bad |= fail
                 slots.append(v)
-            t = log_times[f.hit]
             if bad.any():
                 lost["non-finite coordinates"] += int(np.count_nonzero(bad & non_finite))
                 lost["orientation is not a unit quaternion"] += int(
                     np.count_nonzero(bad & ~non_finite)
                 )
+            if sinks is not None:
+                for sink in sinks:
+                    sink.commit(m, ~bad if bad.any() else None)
+                continue
+            t = log_times[f.hit]
+            if bad.any():
                 t, slots = t[~bad], [v[:, ~bad] for v in slots]
             if t.size:
                 blocks.extend(

@@ -232,3 +232,48 @@ def open_map(path: Path) -> tuple[mmap.mmap, int]:
     if mm is None:
         raise ValueError("empty file")
     return mm, size
+
+
+_FOOTER = struct.Struct("<BQQQI")  # opcode, length, summary start, summary offset start, crc
+OP_STATISTICS, OP_SUMMARY_OFFSET = 0x0B, 0x0E
+_MAX_GROUPS = 64  # summary offset records looked at (a writer has one per record kind)
+
+
+def channel_message_counts(mm: mmap.mmap, size: int) -> dict[int, int]:
+    """Messages per channel id as the file's summary states them (its Statistics record,
+    found through the summary offsets); empty when the file has none or it does not
+    parse. A hint only: nothing read depends on it being true."""
+    try:
+        at = size - len(_MAGIC) - _FOOTER.size
+        if at < len(_MAGIC) or mm[size - len(_MAGIC) : size] != _MAGIC:
+            return {}
+        op, length, summary, offsets, _crc = _FOOTER.unpack_from(mm, at)
+        if op != OP_FOOTER or length != _FOOTER.size - 9 or not 0 < offsets < at:
+            return {}
+        pos, stats, looked = offsets, None, 0
+        while pos + 9 <= at and stats is None and looked < _MAX_GROUPS:  # summary offsets
+            looked += 1
+            op, length = _rec(mm, pos)
+            if op != OP_SUMMARY_OFFSET:
+                return {}
+            group, start, _n = struct.unpack_from("<BQQ", mm, pos + 9)
+            if group == OP_STATISTICS:
+                stats = start
+            pos += 9 + length
+        if stats is None or not summary <= stats < at:
+            return {}
+        op, length = _rec(mm, stats)
+        body = stats + 9
+        if op != OP_STATISTICS or body + length > at or length < 46:
+            return {}
+        (n,) = _u32(mm, body + 42)
+        if n % 10 or 46 + n > length:
+            return {}
+        pairs = np.dtype([("cid", "<u2"), ("n", "<u8")])
+        entries = np.frombuffer(mm, dtype=pairs, count=n // 10, offset=body + 46)
+        return {
+            int(c): int(k)
+            for c, k in zip(entries["cid"].tolist(), entries["n"].tolist(), strict=True)
+        }
+    except (struct.error, ValueError):
+        return {}

@@ -174,6 +174,8 @@ class RawLog:
     stopped_at_byte: int | None = None
     saw_footer: bool = False
     pending: dict[int, list[Piece]] = field(default_factory=dict)
+    # messages per channel id as the file's summary states them: a hint, never trusted
+    expected: dict[int, int] = field(default_factory=dict)
 
     def add_messages(
         self, buf: npt.NDArray[np.uint8], channel: I64, log_time: I64, start: I64, length: I64
@@ -309,6 +311,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
         raise UnreadableLogError(str(path), f"cannot be read: {exc}") from exc
     if mm[: len(_MAGIC)] != _MAGIC:
         raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
+    raw.expected = fs.channel_message_counts(mm, size)
     pos = len(_MAGIC)
     chunk: bytes | None = None
     chunk_start = 0
@@ -556,6 +559,10 @@ class LogReader:
                 acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
                 if resolver is not None and acc.role is Role.TRANSFORM and acc.decoder is None:
                     acc.tf_sink = resolver.tf_sink
+                    if cid in raw.expected:  # room for the channel's samples at once
+                        topic = channel.topic
+                        n = resolver.expected.get(topic, 0) + raw.expected[cid]
+                        resolver.expected[topic] = n
             table = acc.feed(pieces)
             if table is None or acc.role is None or not table.num_rows:
                 return

@@ -35,11 +35,13 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from . import wellknown as wk
-from .cdr_tf import decode_tf_links
+from .arrowbuild import numbers
+from .cdr_tf import Layouts, decode_tf_links
+from .columnar import repeat_str
 from .errors import TfError
 from .mapping import Frames, LogMapping
 from .schema import SCHEMAS, Role
-from .tf import STATIC_TOPIC_SUFFIX, LinkRows, TfTree
+from .tf import STATIC_TOPIC_SUFFIX, LinkRows, TfTree, clean_quaternions
 
 Piece = tuple[
     npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
@@ -52,6 +54,7 @@ I64 = npt.NDArray[np.int64]
 Bool = npt.NDArray[np.bool_]
 
 NOMINAL_NOTE_MM: Final = 1e-6
+_MAX_EXPECTED: Final = 1 << 25  # samples a store reserves at most on the summary's word
 _SEP: Final = "\x00"
 _XYZ: Final = ("x", "y", "z")
 
@@ -127,6 +130,9 @@ class Resolver:
     _tail: pa.Table | None = None  # TfTree.tail of the segments so far
     _tail_parts: list[LinkRows] = field(default_factory=list)  # ... with [frames]
     _stores: dict[tuple[str, str, bool], _LinkStore] = field(default_factory=dict)  # take_tf's
+    _layouts: dict[str, Layouts] = field(default_factory=dict)  # ... and each topic's layouts
+    # messages on each topic, from the file's summary (a capacity hint for take_tf's stores)
+    expected: dict[str, int] = field(default_factory=dict)
     _part_index: dict[str, int] = field(default_factory=dict)
     _part_programs: list[str] = field(default_factory=list)
     _said: set[str] = field(default_factory=set)
@@ -209,14 +215,18 @@ class Resolver:
         """A CDR TF channel's messages, for the tree alone (``[frames]`` set): the reasons
         of those lost, and the pieces of those left to the per-message decoder (whose
         rows come back as TRANSFORMS rows)."""
-        blocks, lost, rest = decode_tf_links(pieces)
         static = topic.endswith(STATIC_TOPIC_SUFFIX)
-        for b in blocks:
-            key = (b.parent, b.child, static)
+        expected = self.expected.get(topic, 0)
+
+        def sink_for(parent: str, child: str) -> _LinkStore:
+            key = (parent, child, static)
             store = self._stores.get(key)
             if store is None:
-                store = self._stores[key] = _LinkStore(*key)
-            store.add(b.log_time, b.v)
+                store = self._stores[key] = _LinkStore(*key, expected)
+            return store
+
+        known = self._layouts.setdefault(topic, Layouts())
+        _, lost, rest = decode_tf_links(pieces, sink_for, known)
         return lost, rest
 
     def _tree(self, tf: pa.Table, ahead: pa.Table | None, cut: int | None) -> TfTree:
@@ -230,10 +240,13 @@ class Resolver:
             tree = TfTree.from_parts([*self._tail_parts, *stored], rows)
             self._tail_parts = tree.tail_parts(cut)
             kept = [] if cut is None else _samples_from(stored, cut)
-            self._stores = {}
+            before, self._stores = self._stores, {}
             for part in kept:
                 key = (part.parent, part.child, part.on_static)
-                self._stores.setdefault(key, _LinkStore(*key)).add(part.log_time, part.v)
+                store = self._stores.get(key)
+                if store is None:
+                    store = self._stores[key] = _LinkStore(*key, before[key].expected)
+                store.add(part.log_time, part.v, clean=part.clean)
             return tree
         pieces = [x for x in (self._tail, tf, ahead) if x is not None and x.num_rows]
         rows = pa.concat_tables(pieces) if pieces else SCHEMAS[Role.TRANSFORM].empty_table()
@@ -300,17 +313,16 @@ class Resolver:
         if not valid.all():
             t, v = t[valid], v[:, valid]
         n = t.size
-        cols = ("x_mm", "y_mm", "z_mm", "qw", "qx", "qy", "qz")
-        return pa.table(
-            {
-                "log_time_ns": t,
-                "stamp_ns": t,
-                "frame_id": pa.repeat(world, n) if n else pa.array([], pa.string()),
-                **{c: v[j] for j, c in enumerate(cols)},
-                "topic": pa.repeat(f"tf:{world}->{tcp}", n) if n else pa.array([], pa.string()),
-            },
-            schema=SCHEMAS[Role.TCP_POSE],
-        )
+        # From numpy buffers: pa.repeat's fresh Arrow memory costs 0.1 s a column here
+        time_ns = numbers(t, pa.int64())
+        columns = [
+            time_ns,
+            time_ns,
+            repeat_str(world, n),
+            *(numbers(v[j], pa.float64()) for j in range(7)),
+            repeat_str(f"tf:{world}->{tcp}", n),
+        ]
+        return pa.Table.from_arrays(columns, schema=SCHEMAS[Role.TCP_POSE])
 
     # ------------------------------------------------------------------ features
     def _programs_of(self, parts: pa.Array | pa.ChunkedArray) -> tuple[I64, pa.Array]:
@@ -449,31 +461,74 @@ class Resolver:
 
 
 class _LinkStore:
-    """One link's samples from one kind of topic, in arrival order: grown in place
-    (``ndarray.resize``: a large buffer is remapped, not copied), so that each sample
-    is written once and the tree can take the arrays as they are."""
+    """One link's samples from one kind of topic, in arrival order, as the tree reads
+    them: log times (cap,) and values (7, cap), each row contiguous, filled in place by
+    the decoder (:class:`ingest.cdr_tf.LinkSink`) with their quaternions cleaned
+    already. The first reservation takes the channel's message count from the file's
+    summary when it is known (pages never written cost nothing); past it, or without
+    it, the store grows by doubling."""
 
-    def __init__(self, parent: str, child: str, on_static: bool) -> None:
+    def __init__(self, parent: str, child: str, on_static: bool, expected: int = 0) -> None:
         self.parent, self.child, self.on_static = parent, child, on_static
         self.t = np.empty(0, np.int64)
-        self.v = np.empty((0, 7))  # (capacity, 7): one sample a row
-        self.n = 0
+        self.v = np.empty((7, 0))
+        self.n = 0  # samples committed
+        self._pending: list[int] = []  # sizes of the reservations not committed yet
+        self._moved = 0  # how far the oldest reservation sits past ``n``
+        self.expected = min(max(expected, 0), _MAX_EXPECTED)
 
-    def add(self, t: I64, v: F64) -> None:
-        """Append samples ``t`` with values ``v`` (7, m)."""
-        end = self.n + t.size
-        if end > self.t.size:  # no views of the buffers exist until rows()
-            cap = max(end, 2 * self.t.size, 1 << 12)
-            self.t.resize(cap, refcheck=False)
-            self.v.resize((cap, 7), refcheck=False)
-        self.t[self.n : end] = t
-        self.v[self.n : end] = v.T
-        self.n = end
+    def reserve(self, m: int) -> tuple[I64, F64]:
+        """Room for ``m`` more samples after those reserved already: their times (m,)
+        and values (7, m)."""
+        start = self.n + self._moved + sum(self._pending)
+        end = start + m
+        if end > self.t.size:
+            cap = max(end, 2 * self.t.size, self.expected, 1 << 12)
+            try:
+                t, v = np.empty(cap, np.int64), np.empty((7, cap))
+            except MemoryError:  # an expected count too large to reserve
+                cap = max(end, 2 * self.t.size)
+                t, v = np.empty(cap, np.int64), np.empty((7, cap))
+            t[:start] = self.t[:start]
+            v[:, :start] = self.v[:, :start]
+            self.t, self.v = t, v
+        self._pending.append(m)
+        return self.t[start:end], self.v[:, start:end]
+
+    def commit(self, m: int, keep: Bool | None) -> None:
+        """The oldest reservation (``m`` samples) is written; ``keep`` those kept (None:
+        all). The samples kept move up to the last committed one."""
+        assert self._pending and self._pending[0] == m
+        self._pending.pop(0)
+        a = self.n
+        src = a + self._moved
+        if keep is None:
+            if src != a:
+                self.t[a : a + m] = self.t[src : src + m]
+                self.v[:, a : a + m] = self.v[:, src : src + m]
+            k = m
+        else:
+            k = int(np.count_nonzero(keep))
+            self.t[a : a + k] = self.t[src : src + m][keep]
+            self.v[:, a : a + k] = self.v[:, src : src + m][:, keep]
+        self.n += k
+        # the next reservation sits where it was reserved: this one's dropped samples on
+        self._moved = 0 if not self._pending else self._moved + m - k
+
+    def add(self, t: I64, v: F64, *, clean: bool) -> None:
+        """Append samples ``t`` with values ``v`` (7, m), cleaning them unless ``clean``."""
+        rt, rv = self.reserve(t.size)
+        rt[...] = t
+        rv[...] = v
+        if not clean:
+            clean_quaternions(rv)
+        self.commit(t.size, None)
 
     def rows(self, *, owned: bool) -> LinkRows:
         """The samples so far; the store must not grow afterwards (views of its buffers)."""
+        n = self.n
         return LinkRows(
-            self.parent, self.child, self.t[: self.n], self.v[: self.n].T, self.on_static, owned
+            self.parent, self.child, self.t[:n], self.v[:, :n], self.on_static, owned, True
         )
 
 

@@ -65,6 +65,7 @@ __all__ = [
     "Step",
     "TfTree",
     "Tree",
+    "clean_quaternions",
 ]
 
 F64 = npt.NDArray[np.float64]
@@ -78,6 +79,8 @@ _CHUNK = 1 << 13  # samples per pass: 64 kB temporaries stay in cache and off mm
 _ARGSORT_LINKS = 32  # above this many links, one argsort beats a mask per link
 _TINY_ANGLE = 1e-9  # below this half-angle slerp's weights are the lerp weights to 1e-18
 
+# One link's samples from one source: log times, on a static topic, values (7, m), clean
+_Piece = tuple[I64, Bool, F64, bool]
 # A pose as seven component arrays (x, y, z in mm, qw, qx, qy, qz), 0-d for a constant.
 _P = tuple[F64, F64, F64, F64, F64, F64, F64]
 
@@ -120,6 +123,8 @@ class LinkRows(NamedTuple):
     v: F64  # (7, m): x, y, z (mm), qw, qx, qy, qz (rows may be strided)
     on_static: bool  # published on a ``tf_static`` topic
     owned: bool = False  # the tree may keep these arrays and clean them in place
+    # already cleaned (:func:`clean_quaternions`) and every value finite: not again
+    clean: bool = False
 
 
 class Tree(NamedTuple):
@@ -230,11 +235,11 @@ class TfTree:
         """The tree of ``parts`` (each one link's samples) followed by the rows of a
         TRANSFORMS table, as :meth:`from_table` would build it from all of them in that
         order: each link's samples are copied once, into its own arrays."""
-        per_link: dict[tuple[str, str], list[tuple[I64, Bool, F64]]] = defaultdict(list)
+        per_link: dict[tuple[str, str], list[_Piece]] = defaultdict(list)
         owned: set[tuple[str, str]] = set()
         for part in parts:
             static = np.full(part.log_time.size, part.on_static)
-            per_link[part.parent, part.child].append((part.log_time, static, part.v))
+            per_link[part.parent, part.child].append((part.log_time, static, part.v, part.clean))
             if part.owned:
                 owned.add((part.parent, part.child))
         if transforms is not None:
@@ -252,13 +257,13 @@ class TfTree:
                     counts[b.present] += b.counts
                 filled = _gather(batches, counts)
                 for name, code in names.items():
-                    per_link[name].append(filled[code])
+                    per_link[name].append((*filled[code], False))
         links: dict[tuple[str, str], Link] = {}
         data: dict[tuple[str, str], _Data] = {}
         for name, got in per_link.items():
             if len(got) == 1 and (name in owned or (transforms is not None and not parts)):
-                t, static, v = got[0]  # this tree's own arrays: cleaned in place
-                good = _clean_blocks(v)
+                t, static, v, clean = got[0]  # this tree's own arrays: cleaned in place
+                good = np.ones(t.size, np.bool_) if clean else _clean_blocks(v)
             else:
                 t, static, v, good = _joined(got)
             if t.size == 0:
@@ -610,12 +615,18 @@ def _gather(batches: list[_Batch], counts: I64) -> list[tuple[I64, Bool, F64]]:
     return out
 
 
-def _clean(v: F64) -> Bool:
-    """Quaternions (rows 3–6) renormalised in place; which columns are all finite."""
+def clean_quaternions(v: F64) -> None:
+    """The quaternions (rows 3–6) of samples ``v`` (7, m) renormalised in place, as the
+    tree cleans every link's samples (``ingest.cdr_tf`` does it as it decodes)."""
     w, x, y, z = v[3:]
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         # in this order: what einsum("ij,ij->j") sums for rows, whatever their strides
         v[3:] /= np.sqrt(((w * w + x * x) + y * y) + z * z)
+
+
+def _clean(v: F64) -> Bool:
+    """Quaternions (rows 3–6) renormalised in place; which columns are all finite."""
+    clean_quaternions(v)
     good: Bool = np.asarray(np.isfinite(v).all(axis=0), np.bool_)
     return good
 
@@ -631,16 +642,20 @@ def _clean_blocks(v: F64) -> Bool:
     return good
 
 
-def _joined(got: list[tuple[I64, Bool, F64]]) -> tuple[I64, Bool, F64, Bool]:
-    """One link's pieces end to end, each cleaned (:func:`_clean`) as it is copied in:
-    no full-size temporaries."""
+def _joined(got: list[_Piece]) -> tuple[I64, Bool, F64, Bool]:
+    """One link's pieces end to end, each cleaned (:func:`_clean`, unless it is clean
+    already) as it is copied in: no full-size temporaries."""
     n = sum(g[0].size for g in got)
     t, static, v = np.empty(n, np.int64), np.empty(n, np.bool_), np.empty((7, n))
     good = np.empty(n, np.bool_)
     a = 0
-    for gt, gs, gv in got:
+    for gt, gs, gv, clean in got:
         b = a + gt.size
         t[a:b], static[a:b], v[:, a:b] = gt, gs, gv
+        if clean:
+            good[a:b] = True
+            a = b
+            continue
         for s in range(a, b, _JOIN_BLOCK):
             e = min(s + _JOIN_BLOCK, b)
             good[s:e] = _clean(v[:, s:e])

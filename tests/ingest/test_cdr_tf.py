@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -206,3 +208,102 @@ def test_link_blocks_are_the_columnar_rows_grouped_by_link(tmp_path: Path) -> No
         np.testing.assert_array_equal(got_t[order], rows.column("log_time_ns").to_numpy())
         want = np.vstack([rows.column(c).to_numpy() for c in cols])
         np.testing.assert_array_equal(got_v[:, order], want)
+
+
+def _pieces(path: Path, cuts: int = 3) -> list[Any]:
+    with path.open("rb") as f:
+        payloads = [(m.data, m.log_time) for _s, _c, m in make_reader(f).iter_messages()]
+    buf = np.frombuffer(b"".join(p for p, _ in payloads), np.uint8)
+    lengths = np.array([len(p) for p, _ in payloads], np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    log_times = np.array([t for _, t in payloads], np.int64)
+    bounds = np.linspace(0, len(payloads), cuts + 1).astype(int)
+    return [
+        (buf, starts[a:b], lengths[a:b], log_times[a:b])
+        for a, b in itertools.pairwise(bounds.tolist())
+    ]
+
+
+def test_sinks_hold_the_blocks_cleaned_in_their_order(tmp_path: Path) -> None:
+    """decode_tf_links into the resolver's link stores (a store reserved small, so that
+    it grows mid-piece; a layout that holds one link twice; lost messages among them)
+    keeps each link's samples in the order and with the values of the blocks, cleaned
+    as the tree cleans them; the tree built from the stores is the blocks' tree."""
+    from ingest.cdr_tf import Layouts
+    from ingest.resolve import _LinkStore
+    from ingest.tf import LinkRows, TfTree, clean_quaternions
+
+    rng = np.random.default_rng(5)
+    msgs: list[tuple[str, int, list[dict[str, Any]]]] = []
+    for i in range(400):
+        t = T0 + i * 4_000_000
+        arm = [
+            _tf("base_link", "link_a", t, rng.normal(size=3), _unit(rng)),
+            _tf("link_a", "flange", t, rng.normal(size=3), _unit(rng)),
+        ]
+        if i in (7, 130, 131):
+            arm[i % 2]["transform"]["translation"]["y"] = float("nan")
+        if i == 250:
+            arm[0]["transform"]["rotation"]["w"] = 3.0
+        msgs.append(("/tf", t, arm))
+        if i % 9 == 0:  # one link twice in a message, the second a later sample
+            twice = [
+                _tf("map", "odom", t + 1, rng.normal(size=3), _unit(rng)),
+                _tf("map", "odom", t + 2, rng.normal(size=3), _unit(rng)),
+            ]
+            if i == 45:
+                twice[1]["transform"]["rotation"]["x"] = 5.0
+            msgs.append(("/tf", t + 1, twice))
+    path = tmp_path / "tf.mcap"
+    _write(path, msgs)
+    pieces = _pieces(path)
+    blocks, lost, rest = decode_tf_links(pieces)
+    stores: dict[tuple[str, str], _LinkStore] = {}
+
+    def sink_for(parent: str, child: str) -> _LinkStore:
+        return stores.setdefault((parent, child), _LinkStore(parent, child, False, 50))
+
+    known = Layouts()
+    sunk, lost_s, rest_s = [], Counter[str](), []
+    for piece in pieces:  # one call a piece, as the reader makes them
+        b, lo, re = decode_tf_links([piece], sink_for, known)
+        sunk += b
+        lost_s.update(lo)
+        rest_s += re
+    assert sunk == []
+    assert (
+        lost_s
+        == lost
+        == {
+            "non-finite coordinates": 3,
+            "orientation is not a unit quaternion": 2,
+        }
+    )
+    assert [r[1].tolist() for r in rest_s] == [r[1].tolist() for r in rest]
+    assert set(stores) == {(b.parent, b.child) for b in blocks}
+    parts, want_parts = [], []
+    for link, store in stores.items():
+        mine = [b for b in blocks if (b.parent, b.child) == link]
+        want_t = np.concatenate([b.log_time for b in mine])
+        want_v = np.concatenate([b.v for b in mine], axis=1)
+        clean_quaternions(want_v)
+        got = store.rows(owned=False)
+        assert got.clean
+        np.testing.assert_array_equal(got.log_time, want_t)
+        np.testing.assert_array_equal(got.v, want_v)  # bit for bit, order included
+        parts.append(got)
+        uncleaned = np.concatenate([b.v for b in mine], axis=1)
+        want_parts.append(
+            LinkRows(*link, np.concatenate([b.log_time for b in mine]), uncleaned, False)
+        )
+    assert stores["map", "odom"].t.size > 50  # grew past its reservation
+    a, b = TfTree.from_parts(parts), TfTree.from_parts(want_parts)
+    assert a.links == b.links
+    t = a.sample_times("base_link", "flange")
+    np.testing.assert_array_equal(
+        a.lookup_columns("base_link", "flange", t).v, b.lookup_columns("base_link", "flange", t).v
+    )
+    t = a.sample_times("map", "odom")
+    np.testing.assert_array_equal(
+        a.lookup_columns("map", "odom", t).v, b.lookup_columns("map", "odom", t).v
+    )
