@@ -40,7 +40,7 @@ _INT, _FLOAT, _STR = 0, 1, 2
 _NV = len(jt.LEAVES)
 _SEGS = 2 * _NV  # a message's segments: value 0, bytes to value 1, …, value 9, bytes on
 
-Kernel = Callable[..., int]
+Kernel = Callable[..., tuple[int, bool]]
 
 # Eisel-Lemire (as in fast_float and Rust's core::num::dec2flt): the double nearest
 # w * 10**q from the leading 128 bits of 5**q. The constants typed, so that the compiled
@@ -138,6 +138,49 @@ def _lemire(w: np.uint64, q: int, pow5: npt.NDArray[np.uint64]) -> tuple[bool, n
     return True, (np.uint64(power2) << np.uint64(52)) | (mant ^ _HIDDEN)
 
 
+_H30 = np.uint64(0x3030303030303030)
+_HF0 = np.uint64(0xF0F0F0F0F0F0F0F0)
+_H06 = np.uint64(0x0606060606060606)
+_H7F = np.uint64(0x7F7F7F7F7F7F7F7F)
+_H76 = np.uint64(0x7676767676767676)
+_H80 = np.uint64(0x8080808080808080)
+_L8 = np.uint64(0x00FF00FF00FF00FF)
+_L16 = np.uint64(0x0000FFFF0000FFFF)
+_L32 = _LO32
+_TAIL = np.asarray([(1 << (8 * r)) - 1 for r in range(8)], dtype=np.uint64)  # r low bytes
+_P10U = np.asarray([10**k for k in range(9)], dtype=np.uint64)
+
+
+def _lead_digits(word: np.uint64) -> int:
+    """How many of the 8 bytes of ``word`` (little-endian: first byte lowest) are ASCII
+    digits before the first that is not (8: all)."""
+    t = word ^ _H30  # a digit: 0-9 in its byte
+    other = (((t & _H7F) + _H76) | t) & _H80  # the top bit of each byte that is no digit
+    if other == _ZERO:
+        return 8
+    k = 0  # the lowest set bit's byte (no byte carries into the next: no overflow)
+    if (other & _LO32) == _ZERO:
+        k = 4
+        other = other >> _S32
+    if (other & np.uint64(0xFFFF)) == _ZERO:
+        k += 2
+        other = other >> np.uint64(16)
+    if (other & np.uint64(0xFF)) == _ZERO:
+        k += 1
+    return k
+
+
+def _digits_value(word: np.uint64, k: int) -> np.uint64:
+    """The integer the first ``k`` (1-8) bytes of ``word`` write, all digits: shifted to
+    the top (the bytes after them out, zero digits in), then pairs, quads, the eight
+    combined (SWAR; no product leaves 64 bits)."""
+    s = np.uint64(64 - 8 * k)
+    v = (word << s) - (_H30 << s)
+    v = (v * _TEN + (v >> np.uint64(8))) & _L8
+    v = (v * np.uint64(100) + (v >> np.uint64(16))) & _L16
+    return (v * np.uint64(10000) + (v >> _S32)) & _L32
+
+
 def _spans(
     buf: U8,
     buf64: npt.NDArray[np.uint64],
@@ -159,15 +202,17 @@ def _spans(
     ints: I64,
     floats: F64,
     fbits: npt.NDArray[np.uint64],
-) -> int:
-    """For each payload ``first`` to ``stop``: whether it is regular (``ok``), where each
-    value starts and how wide it is (``vstart``, ``width``: (n, 10), byte order), and the
-    numbers' values (``ints`` (n, 2), ``floats`` (7, n); ``column``: each value's row
-    there) where they are exact here; the others are marked in ``slow`` (n, 10), for
-    Arrow to parse. Returns how many those are. A float written as an integer of more
-    than 308 digits is not regular: ``json`` reads it as an ``int``, which ``float`` may
-    refuse (OverflowError) and ``int`` may refuse to read (``sys.get_int_max_str_digits``,
-    640 at least), where Arrow would give inf.
+) -> tuple[int, bool]:
+    """For each payload ``first`` to ``stop``: whether it is regular (``ok``; also in
+    buffer order and apart from the payloads before it: the string views over the buffer
+    never go back), where each value starts and how wide it is (``vstart``, ``width``:
+    (n, 10), byte order), and the numbers' values (``ints`` (2, n), ``floats`` (7, n);
+    ``column``: each value's row there) where they are exact here; the others are marked
+    in ``slow`` (n, 10), for Arrow to parse. Returns how many those are, and whether
+    every frame id the kernel read has the same bytes. A float written as an integer of
+    more than 308 digits is not regular: ``json`` reads it as an ``int``, which ``float``
+    may refuse (OverflowError) and ``int`` may refuse to read
+    (``sys.get_int_max_str_digits``, 640 at least), where Arrow would give inf.
 
     Exact here: an integer of up to 18 digits; a float whose digits (leading zeros
     dropped) are at most 19, an integer M < 10**19 with a power of ten E: when M < 2**53
@@ -178,30 +223,46 @@ def _spans(
     reads it.
 
     ``buf64`` and ``lits64`` are the 8-byte words at every byte offset of ``buf`` and
-    ``lits`` (:func:`_words`). Plain Python (the kernel's source, compiled by
+    of ``lits`` padded with 8 zero bytes (:func:`_words`): literals are compared a word
+    at a time (a literal shorter than 8 bytes as the first bytes of one), digits are
+    read 8 at a time (:func:`_lead_digits`, :func:`_digits_value`), bytes one by one only
+    in a payload's last 7. Plain Python (the kernel's source, compiled by
     :func:`kernel`); every read is inside the payload."""
     n_slow = 0
     nv = kinds.size
+    ref_s = -1  # the first frame id seen: its start and width
+    ref_w = -1
+    same = True  # every frame id seen is the first one
+    reach = 0  # the furthest any payload so far reaches
     for i in range(first, stop):
         p = starts[i]
         e = p + lengths[i]
-        good = True
-        for j in range(nv + 1):
+        good = p >= reach
+        reach = max(reach, e)
+        j = 0
+        while good:
             a = lit_off[j]
             n = lit_off[j + 1] - a
             if p + n > e:
                 good = False
                 break
-            t = 0
-            while t + 8 <= n:  # 8 bytes at a time (``buf64``, ``lits64``: words at every byte)
-                if buf64[p + t] != lits64[a + t]:
+            if n >= 8:  # words (``buf64``, ``lits64``: at every byte), the last overlapping
+                t = 0
+                while t + 8 < n:
+                    if buf64[p + t] != lits64[a + t]:
+                        good = False
+                        break
+                    t += 8
+                if good and buf64[p + n - 8] != lits64[a + n - 8]:
                     good = False
-                    break
-                t += 8
-            while good and t < n:
-                if buf[p + t] != lits[a + t]:
+            elif p + 8 <= e:  # one word, its first n bytes (``lits64``: padded)
+                if ((buf64[p] ^ lits64[a]) & _TAIL[n]) != _ZERO:
                     good = False
-                t += 1
+            else:
+                for t in range(n):
+                    if buf[p + t] != lits[a + t]:
+                        good = False
+                        break
             if not good:
                 break
             p += n
@@ -220,7 +281,18 @@ def _spans(
                     break
                 vstart[i, j] = p
                 width[i, j] = q - p
+                if ref_w < 0:
+                    ref_s, ref_w = p, q - p
+                elif same:
+                    if q - p != ref_w:
+                        same = False
+                    else:
+                        for t in range(ref_w):
+                            if buf[p + t] != buf[ref_s + t]:
+                                same = False
+                                break
                 p = q
+                j += 1
                 continue
             neg = q < e and buf[q] == 45  # '-'
             if neg:
@@ -232,7 +304,20 @@ def _spans(
             if q < e and buf[q] == 48:  # '0'
                 q += 1
             elif q < e and 49 <= buf[q] <= 57:
-                while q < e and 48 <= buf[q] <= 57:
+                while q + 8 <= e:  # 8 bytes at a time, inside the payload
+                    word = buf64[q]
+                    k = _lead_digits(word)
+                    if k == 0:
+                        break
+                    keep = min(k, 19 - nd) if nd < 19 else 0
+                    if keep > 0:
+                        m = m * _P10U[keep] + _digits_value(word, keep)
+                    exp10 += k - keep
+                    nd += k
+                    q += k
+                    if k < 8:
+                        break
+                while q < e and 48 <= buf[q] <= 57:  # the payload's last bytes
                     if nd < 19:
                         m = m * _TEN + np.uint64(int(buf[q]) - 48)
                     else:
@@ -272,15 +357,28 @@ def _spans(
                 if not (q < e and 48 <= buf[q] <= 57):
                     good = False
                     break
-                while q < e and 48 <= buf[q] <= 57:
-                    d = int(buf[q]) - 48
-                    if nd == 0 and d == 0:  # a leading zero: not significant
+                if nd == 0:  # leading zeros: not significant
+                    while q < e and buf[q] == 48:
                         exp10 -= 1
-                    else:
-                        if nd < 19:
-                            m = m * _TEN + np.uint64(d)
-                            exp10 -= 1
-                        nd += 1
+                        q += 1
+                while q + 8 <= e:
+                    word = buf64[q]
+                    k = _lead_digits(word)
+                    if k == 0:
+                        break
+                    keep = min(k, 19 - nd) if nd < 19 else 0
+                    if keep > 0:
+                        m = m * _P10U[keep] + _digits_value(word, keep)
+                        exp10 -= keep
+                    nd += k
+                    q += k
+                    if k < 8:
+                        break
+                while q < e and 48 <= buf[q] <= 57:
+                    if nd < 19:
+                        m = m * _TEN + np.uint64(int(buf[q]) - 48)
+                        exp10 -= 1
+                    nd += 1
                     q += 1
                 integer = False
             if not special and q < e and (buf[q] == 101 or buf[q] == 69):  # 'e', 'E'
@@ -307,7 +405,7 @@ def _spans(
             c = column[j]
             if kind == _INT:
                 if nd <= 18:
-                    ints[i, c] = -np.int64(m) if neg else np.int64(m)
+                    ints[c, i] = -np.int64(m) if neg else np.int64(m)
                 else:
                     slow[i, j] = True
                     n_slow += 1
@@ -328,8 +426,9 @@ def _spans(
             vstart[i, j] = p
             width[i, j] = q - p
             p = q
+            j += 1
         ok[i] = good and p == e
-    return n_slow
+    return n_slow, same and ref_w >= 0
 
 
 @functools.cache
@@ -342,7 +441,7 @@ def kernel() -> Kernel | None:
         return None
     from numba.extending import register_jitable
 
-    for callee in (_mul128, _lemire):  # compiled where the kernel calls them
+    for callee in (_mul128, _lemire, _lead_digits, _digits_value):  # the kernel's callees
         register_jitable(callee)
     return cast(Kernel, numba.njit(nogil=True, cache=True, boundscheck=False)(_spans))
 
@@ -363,17 +462,20 @@ class _Spans(NamedTuple):
     width: I64
     ok: Mask
     slow: Mask
-    ints: I64
+    ints: I64  # (2, n)
     floats: F64  # (7, n)
     n_slow: int
+    same: bool
 
 
 class _Shape:
     """A template as the kernel's arrays (kept per template)."""
 
     def __init__(self, tpl: jt.Template) -> None:
-        self.lits = np.frombuffer(b"".join(tpl.lits), dtype=np.uint8)
-        self.lits64 = _words(self.lits)
+        joined = b"".join(tpl.lits)
+        self.lits = np.frombuffer(joined, dtype=np.uint8)
+        # a word at every byte of the literals (the last ones padded: masked compares)
+        self.lits64 = _words(np.frombuffer(joined + bytes(8), dtype=np.uint8))
         self.lit_off = np.zeros(len(tpl.lits) + 1, dtype=np.int64)
         np.cumsum([len(x) for x in tpl.lits], out=self.lit_off[1:])
         kind = dict.fromkeys(jt.INTS, _INT) | dict.fromkeys(jt.FLOATS, _FLOAT) | {jt.FRAME: _STR}
@@ -383,7 +485,7 @@ class _Shape:
         slot = {leaf: j for j, leaf in enumerate(tpl.leaf)}
         self.int_slots = np.asarray([slot[i] for i in jt.INTS], dtype=np.int64)
         self.float_slots = np.asarray([slot[i] for i in jt.FLOATS], dtype=np.int64)
-        self.frame_seg = 2 * slot[jt.FRAME]
+        self.frame_slot = slot[jt.FRAME]
 
 
 @functools.lru_cache(maxsize=64)
@@ -400,13 +502,14 @@ def _run(run: Kernel, buf: U8, starts: I64, lengths: I64, shape: _Shape) -> _Spa
         np.empty((n, _NV), dtype=np.int64),
         np.empty(n, dtype=bool),
         np.empty((n, _NV), dtype=bool),
-        np.empty((n, len(jt.INTS)), dtype=np.int64),
+        np.empty((len(jt.INTS), n), dtype=np.int64),
         np.empty((len(jt.FLOATS), n), dtype=np.float64),
         0,
+        False,
     )
     view = buf.view()
     view.flags.writeable = False
-    n_slow = run(
+    n_slow, same = run(
         view,
         _words(view),
         np.ascontiguousarray(starts, dtype=np.int64),
@@ -423,7 +526,7 @@ def _run(run: Kernel, buf: U8, starts: I64, lengths: I64, shape: _Shape) -> _Spa
         *out[:6],
         out.floats.view(np.uint64),
     )
-    return out._replace(n_slow=n_slow)
+    return out._replace(n_slow=int(n_slow), same=bool(same))
 
 
 def fits(buf: U8, start: int, length: int, tpl: jt.Template) -> bool:
@@ -436,27 +539,15 @@ def fits(buf: U8, start: int, length: int, tpl: jt.Template) -> bool:
     return bool(got.ok[0])
 
 
-def _one_frame(buf: U8, fs: I64, fw: I64) -> pa.Array | None:
-    """The frame ids as one string repeated, when they are all the same (the usual: one
-    writer, one frame), else None. Compared 8 bytes at a time, by the words that end
-    where each frame id ends, 8, 16 … bytes on (a frame id starts 13 bytes or more into
-    its payload: ``{"frame_id":"``, so none of them begins before the buffer)."""
-    width = int(fw[0])
-    if not (fw == width).all() or width > 64 or width * fs.size >= 2**31 or buf.size < 16:
+def _repeated(buf: U8, start: int, width: int, k: int) -> pa.Array | None:
+    """The frame id ``buf[start : start + width]`` ``k`` times (the usual: one writer,
+    one frame), or None beyond int32 offsets. Its UTF-8 not checked here."""
+    if width * k >= 2**31:
         return None
-    words = _words(buf)
-    end = fs + width
-    for back in range(8, width + 8, 8):
-        got = words[end - back]
-        if width < back:  # the last (first) word: only the frame's bytes
-            got >>= np.uint64(8 * (back - width))
-        if not (got == got[0]).all():
-            return None
-    first = buf[int(fs[0]) : int(fs[0]) + width].tobytes()
     return pa.StringArray.from_buffers(
-        fs.size,
-        pa.py_buffer(np.arange(fs.size + 1, dtype=np.int32) * np.int32(width)),
-        pa.py_buffer(first * fs.size),
+        k,
+        pa.py_buffer(np.arange(k + 1, dtype=np.int32) * np.int32(width)),
+        pa.py_buffer(buf[start : start + width].tobytes() * k),
     )
 
 
@@ -477,52 +568,50 @@ def scan(
         raise ValueError("payload spans outside the buffer")
     shape = _shape(tpl)
     got = _run(run, buf, starts, lengths, shape)
-    ok = got.ok
-    # In buffer order, apart: the segments of the casts never go back.
-    if n > 1:
-        ok[1:] &= starts[1:] >= np.maximum.accumulate(ends[:-1])
-    idx = np.flatnonzero(ok)
+    idx = np.flatnonzero(got.ok)  # regular, and in buffer order, apart (the kernel's)
     k = idx.size
     if k == 0:
         return regular, *jt.empty_result()
     every = k == n
     vs, w = (got.vstart, got.width) if every else (got.vstart[idx], got.width[idx])
-    end = int(vs[-1, -1] + w[-1, -1])
-    off = np.empty(_SEGS * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
-    grid = off[:-1].reshape(k, _NV, 2)
-    grid[:, :, 0] = vs
-    grid[:, :, 1] = vs + w
-    off[-1] = end
-    segs = (pa.large_string() if end >= 2**31 else pa.string(), pa.py_buffer(off))
-    data = pa.py_buffer(buf)
+    f = shape.frame_slot
+    frames = _repeated(buf, int(vs[0, f]), int(w[0, f]), k) if got.same else None
+    if frames is None or got.n_slow:  # one string array over the values where they lie
+        end = int(vs[-1, -1] + w[-1, -1])
+        off = np.empty(_SEGS * k + 1, dtype=np.int64 if end >= 2**31 else np.int32)
+        grid = off[:-1].reshape(k, _NV, 2)
+        grid[:, :, 0] = vs
+        grid[:, :, 1] = vs + w
+        off[-1] = end
+        segs = (pa.large_string() if end >= 2**31 else pa.string(), pa.py_buffer(off))
+        data = pa.py_buffer(buf)
 
     def view(valid: Mask | None) -> pa.Array:
         bits = None if valid is None else pa.py_buffer(np.packbits(valid, bitorder="little"))
         return pa.Array.from_buffers(segs[0], _SEGS * k, [bits, segs[1], data])
 
     good = np.ones(k, dtype=bool)
-    frames = _one_frame(buf, vs[:, shape.frame_seg // 2], w[:, shape.frame_seg // 2])
     if frames is None:
-        frames = view(None).take(arrow(np.arange(k) * _SEGS + shape.frame_seg))
+        frames = view(None).take(arrow(np.arange(k) * _SEGS + 2 * f))
     try:
-        frames.validate(full=True)
+        (frames.slice(0, 1) if got.same else frames).validate(full=True)
     except pa.ArrowInvalid:  # invalid UTF-8: the frames Python's decoder rejects
-        for r, f in enumerate(frames.cast(pa.binary()).to_pylist()):
+        for r, name in enumerate(frames.cast(pa.binary()).to_pylist()):
             try:
-                f.decode("utf-8")
+                name.decode("utf-8")
             except UnicodeDecodeError:
                 good[r] = False
         frames = frames.cast(pa.binary()).filter(arrow(good)).cast(pa.string())
         named = np.flatnonzero(good)
     else:
         named = np.arange(k)
-    ints, floats = (got.ints, got.floats.T) if every else (got.ints[idx], got.floats.T[idx])
+    ints, floats = (got.ints, got.floats) if every else (got.ints[:, idx], got.floats[:, idx])
     if got.n_slow:  # the numbers the kernel left, parsed by Arrow where they lie
         slow = (got.slow if every else got.slow[idx]) & good[:, None]
         cast_ok = np.ones(_SEGS * k, dtype=bool)
         for kind, cols, into in (
-            (pa.int64(), shape.int_slots, ints),
-            (pa.float64(), shape.float_slots, floats),
+            (pa.int64(), shape.int_slots, ints.T),
+            (pa.float64(), shape.float_slots, floats.T),
         ):
             valid = np.zeros((k, _NV, 2), dtype=bool)
             valid[:, cols, 0] = slow[:, cols]
@@ -535,15 +624,9 @@ def scan(
             good &= cast_ok.reshape(k, _SEGS).all(axis=1)
     sel = np.flatnonzero(good)
     if sel.size < k:
-        ints, floats = ints[sel], floats[sel]
+        ints, floats = ints[:, sel], floats[:, sel]
     if sel.size < named.size:
         frames = frames.filter(arrow(good[named]))
     regular[idx[sel]] = True
-    # the floats (m, 7) in Fortran order: tcp_rows reads them by column
-    return (
-        regular,
-        np.ascontiguousarray(ints[:, 0]),
-        np.ascontiguousarray(ints[:, 1]),
-        frames,
-        np.asfortranarray(floats),
-    )
+    # the floats (m, 7) in Fortran order (the kernel's rows): tcp_rows reads them by column
+    return regular, ints[0], ints[1], frames, floats.T
