@@ -265,19 +265,41 @@ def test_agrees_with_numpy_scan() -> None:
         )
 
 
-def test_unordered_or_overlapping_spans_left_to_the_caller() -> None:
-    """Payload spans out of buffer order are not regular (the cast's segments never go
-    back); spans outside the buffer raise (the caller falls back per message)."""
+@pytest.mark.parametrize("which", RUNS)
+def test_unordered_or_overlapping_spans_left_to_the_caller(which: str) -> None:
+    """Payload spans out of buffer order or overlapping one before are not regular (the
+    cast's segments never go back); spans outside the buffer raise (the caller falls
+    back per message)."""
     tpl = jt.template(_text())
     assert tpl is not None
     a, b = _text(x="1"), _text(x="2")
     buf = np.frombuffer(a + b, dtype=np.uint8)
     starts = np.asarray([len(a), 0], dtype=np.int64)
     lengths = np.asarray([len(b), len(a)], dtype=np.int64)
-    regular, *_ = jsonspans.scan(buf, starts, lengths, tpl)
+    regular, *_ = jsonspans.scan(buf, starts, lengths, tpl, run=RUNS[which])
     assert regular.tolist() == [True, False]
+    twice = np.asarray([0, 0, len(a)], dtype=np.int64)  # the same span twice, then b
+    regular, *_ = jsonspans.scan(buf, twice, np.asarray([len(a)] * 3), tpl, run=RUNS[which])
+    assert regular.tolist() == [True, False, True]
     with pytest.raises(ValueError, match="outside"):
         jsonspans.scan(buf, np.asarray([1]), np.asarray([buf.size]), tpl)
+
+
+@pytest.mark.parametrize("which", RUNS)
+def test_one_frame_id_in_every_payload(which: str) -> None:
+    """Every payload naming the same frame (one string repeated, its UTF-8 checked once):
+    with numbers left to Arrow among them; an invalid UTF-8 frame id in all of them (none
+    regular); one frame id that differs late in its bytes or in its width (each one's own)."""
+    tpl = jt.template(_text())
+    assert tpl is not None
+    odd = ["NaN", "1.5", "0.12345678901234567890123", "-Infinity", "1" * 25, "2e-400"]
+    assert _check([_text(x=x, frame="tool0") for x in odd], tpl, RUNS[which]).all()
+    bad = _text().replace(b'"base"', b'"ba\xffse"')
+    assert not _check([bad] * 4, tpl, RUNS[which]).any()
+    assert _check([_text(), bad, _text()], tpl, RUNS[which]).tolist() == [True, False, True]
+    for other in ("basf", "bas", "base_", "Base"):
+        mixed = [_text(), _text(), _text(frame=other), _text()]
+        assert _check(mixed, tpl, RUNS[which]).all()
 
 
 def test_template_reused_only_when_it_fits() -> None:
