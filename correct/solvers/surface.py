@@ -31,6 +31,12 @@ again by the general path. Its results agree with the general path's to rounding
 offsets (a few 1e-13 mm) and within 1e-6 relative in the sigmas and condition numbers
 (taken from the normal matrix one small step before the solution).
 
+**Compiled** (:mod:`~correct.solvers.surface_jit`, numba): in a call of
+``KERNEL_AFTER`` parts or more, a chunk of surface points only (six or more a part, every
+parameter free) takes :func:`_free_fit`'s steps and decisions in per-part kernels,
+part-major, from the inputs as given to the residuals (:func:`_free_fit_compiled`; the
+same numbers to rounding, and the same parts left to the general path).
+
 **Identifiability** (:func:`~correct.solvers.surface_linalg.identify`): the normal
 matrix at the identity, scaled per unit weight with the rotations times the RMS radius
 ``L`` of the contact points (1 on the diagonal for a well spread cloud), is reduced
@@ -56,7 +62,9 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterable
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -86,6 +94,7 @@ from correct.solvers.fit import (
 )
 from correct.solvers.lsq import lsq6
 from correct.solvers.surface_linalg import (
+    POWER_STEPS,
     argmax0,
     back_substitute,
     centring,
@@ -137,6 +146,12 @@ _FREE_EVALS = 4
 # 0.16 mm, 1e-4 mm, 3e-13 mm; relative, at most 0.68, 0.13, ...). Only a guess of which
 # factor to compute: a step not near after it is taken in the parameters, as well.
 _LAST_ATOL = 0.3
+# Parts in one call from which chunks of surface points only (3-2-1, ...) are fitted by
+# the compiled kernels (:mod:`~correct.solvers.surface_jit`; the same numbers to
+# rounding): numba's import and the kernels cached on disk cost ~0.5 s once per process
+# (their first compilation on a machine ~10 s), ~2 µs a part is saved after that; a
+# smaller call keeps the plane code.
+KERNEL_AFTER = 50_000
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -232,6 +247,7 @@ def lsq_surface(
         # A row of all False leaves that part to identification.
         fixed = np.where(fixed.any(axis=1, keepdims=True), fixed, np.asarray(free)[None, :])
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
+    compiled = n >= KERNEL_AFTER
     return _in_chunks(
         n,
         lambda sl: _lsq_surface(
@@ -246,6 +262,7 @@ def lsq_surface(
             iterations,
             rank_tol,
             max_condition,
+            compiled,
         ),
         size=_CHUNK,
     )
@@ -276,28 +293,32 @@ def _lsq_surface(
     iterations: int,
     rank_tol: float,
     max_condition: float | None,
+    compiled: bool = False,
 ) -> PoseFit:
-    st = _stats(nom, meas, sig, nrm, used)
-    if (
-        fixed is None
-        and all(free)
-        and iterations >= _FREE_EVALS
-        and bool((st.wsum > 0.0).all())
-        and bool((st.n_eq >= 6.0).all())
-    ):
-        # Every parameter free and enough equations for all six: the fast path, with the
-        # parts it cannot vouch for solved again by the general one.
+    free_fit = fixed is None and all(free) and iterations >= _FREE_EVALS
+    kernels = None
+    if compiled and free_fit and nrm is not None and _surfaces_only(nrm, used):
+        kernels = _kernels()
+    if kernels is not None and nrm is not None:
+        # Every parameter free, six or more surface points a part and no point feature.
+        fit, fail = _free_fit_compiled(kernels, nom, meas, sig, nrm, used, rank_tol,
+                                       max_condition)  # fmt: skip
+    else:
+        st = _stats(nom, meas, sig, nrm, used)
+        if not (free_fit and bool((st.wsum > 0.0).all()) and bool((st.n_eq >= 6.0).all())):
+            return _general(st, nom, meas, sig, used, free, fixed, constrained, iterations,
+                            rank_tol, max_condition)  # fmt: skip
+        # Every parameter free and enough equations for all six: the fast path.
         fit, fail = _free_fit(st, nom, meas, sig, used, rank_tol, max_condition)
-        idx = np.flatnonzero(fail)
-        if idx.size:
-            sub_nrm = None if nrm is None else nrm[idx]
-            sub = _general(_stats(nom[idx], meas[idx], sig[idx], sub_nrm, used[idx]),
-                           nom[idx], meas[idx], sig[idx], used[idx], free, None,
-                           constrained[idx], iterations, rank_tol, max_condition)  # fmt: skip
-            fit = _overwrite(fit, idx, sub)
-        return fit
-    return _general(st, nom, meas, sig, used, free, fixed, constrained, iterations,
-                    rank_tol, max_condition)  # fmt: skip
+    # The parts the fast path cannot vouch for, solved again by the general one.
+    idx = np.flatnonzero(fail)
+    if idx.size:
+        sub_nrm = None if nrm is None else nrm[idx]
+        sub = _general(_stats(nom[idx], meas[idx], sig[idx], sub_nrm, used[idx]),
+                       nom[idx], meas[idx], sig[idx], used[idx], free, None,
+                       constrained[idx], iterations, rank_tol, max_condition)  # fmt: skip
+        fit = _overwrite(fit, idx, sub)
+    return fit
 
 
 def _free_fit(
@@ -400,6 +421,124 @@ def _free_fit(
                   x_fin[:3], x_fin[3:], radius, centre, np.zeros(n, dtype=bool),
                   _no_reasons(n), max_condition, (rot_f, axes_f, quat_from_trig(tr)))  # fmt: skip
     return fit, fail
+
+
+def _surfaces_only(nrm: F64, used: Bool) -> bool:
+    """Every feature of the chunk is a surface point (finite normal) and every part uses
+    six or more: the chunks :func:`_free_fit_compiled` fits."""
+    return bool(np.isfinite(nrm).all()) and bool((used.sum(axis=1) >= 6).all())
+
+
+@functools.cache
+def _kernels() -> ModuleType | None:
+    """:mod:`~correct.solvers.surface_jit` (compiled on first use, cached on disk), or
+    None without numba."""
+    try:
+        from correct.solvers import surface_jit
+    except ImportError:  # pragma: no cover - numba is a dependency; a platform without it
+        return None
+    return surface_jit
+
+
+def _free_fit_compiled(
+    kernels: ModuleType,
+    nom: F64,
+    meas: F64,
+    sig: F64,
+    nrm: F64,
+    used: Bool,
+    rank_tol: float,
+    max_condition: float | None,
+) -> tuple[PoseFit, Bool]:
+    """:func:`_free_fit` of a chunk of surface points only (:func:`_surfaces_only`; its
+    start is the identity) by the compiled per-part kernels, part-major, with the same
+    chunk decisions: the identity's step and identification, Gauss-Newton steps until
+    they are small (the one after a step below ``_LAST_ATOL`` in the parameters, its
+    factor kept), then at once the chord step, the sigmas and the condition number from
+    the normal matrix of the last evaluation (the chord step in the parameters whatever
+    frame that evaluation's step was solved in: the same to second order in two steps
+    below ``_MOVED_TOL``), and the residuals (:func:`_assemble`'s numbers)."""
+    nom, meas, nrm = (np.ascontiguousarray(a) for a in (nom, meas, nrm))
+    n, k, _ = nom.shape
+    w, known = _weights(sig, used)
+    pk, ep = np.empty((n, k, 7)), np.empty((n, 3, 3))
+    wsum, radius, centre, step = np.empty(n), np.empty(n), np.empty((n, 3)), np.empty((n, 6))
+    singular, determined = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
+    if kernels.start_kernel(nom, meas, nrm, w, rank_tol, pk, ep, wsum, radius, centre, step,
+                            singular, determined):  # fmt: skip
+        raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
+    fail = singular | ~determined
+    x, x_new, moved = np.zeros((n, 6)), np.empty((n, 6)), np.empty(n)
+    near, last = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
+    evals = 1
+    params = False  # the last step solved in the parameters, its factor kept
+    h_params, low_params = np.empty((n, 6, 6)), np.empty((n, 6, 6))
+    while True:  # the loop of :func:`_free_fit`
+        kernels.advance_kernel(x, step, singular, radius, _NEAR_ATOL, _LAST_ATOL, x_new, moved,
+                               near, last)  # fmt: skip
+        if evals >= _FREE_EVALS or (
+            near.all() and np.count_nonzero(~(moved <= _MOVED_TOL)) <= n // 64
+        ):
+            break
+        params = bool(last.all())
+        x, x_new = x_new, x
+        kernels.step_kernel(pk, ep, x, params, step, singular, h_params, low_params)
+        evals += 1
+    x_fin, sigma, condition = np.empty((n, 6)), np.empty((n, 6)), np.empty(n)
+    rot, quat, converged = np.empty((n, 3, 3)), np.empty((n, 4)), np.empty(n, dtype=bool)
+    kernels.finish_kernel(pk, ep, wsum, radius, centre, x, x_new, params, singular, h_params,
+                          low_params, POWER_STEPS, x_fin, converged, sigma, condition, rot,
+                          quat)  # fmt: skip
+    fail |= singular | ~converged | ~(moved <= _MOVED_TOL)
+    sigma[~known] = np.nan
+    bad, reasons = np.zeros(n, dtype=bool), _no_reasons(n)
+    _gate_condition(bad, reasons, condition, max_condition)
+    any_bad = bool(bad.any())
+    if any_bad:  # as :func:`_assemble` has them
+        for a in (x_fin, rot, quat, sigma):
+            a[bad] = np.nan
+    fitted, residual, dist = np.empty((n, k, 3)), np.empty((n, k, 3)), np.empty((n, k))
+    fit_rms, fit_max, chi = np.empty(n), np.empty(n), np.empty(n)
+    kernels.residual_kernel(nom, meas, nrm, rot, x_fin, np.ascontiguousarray(used),
+                            np.ascontiguousarray(sig), _SIGMA_FLOOR_MM, fitted, residual,
+                            dist, fit_rms, fit_max, chi)  # fmt: skip
+    dof = used.sum(axis=1) - 6.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        chi2 = np.where(known & (dof > 0), chi / np.maximum(dof, 1), np.nan)
+    if any_bad:
+        fit_rms[bad] = fit_max[bad] = chi2[bad] = np.nan
+    fit = PoseFit(
+        method=Method.SURFACE,
+        rotation=rot,
+        translation=x_fin[:, 3:],
+        angles=x_fin[:, :3],
+        quat_wxyz=quat,
+        sigma=sigma,
+        degenerate=bad,
+        reason=tuple(np.where(bad, reasons, "").tolist()) if any_bad else ("",) * n,
+        fitted=fitted,
+        residual=residual,
+        residual_mm=dist,
+        fit_rms_mm=fit_rms,
+        fit_max_mm=fit_max,
+        outlier=~used,
+        condition=condition,
+        chi2_reduced=chi2,
+        locked=(),
+        solved=np.repeat(~bad[:, None], 6, axis=1),
+        notes=("",) * n,
+    )
+    return fit, fail
+
+
+def _weights(sig: F64, used: Bool) -> tuple[F64, Bool]:
+    """``(n, k)`` weights of the used features and ``(n,)`` every used sigma known, by
+    :func:`~correct.solvers.surface_model._stats`' rule (part-major)."""
+    if bool(used.all()) and bool((sig > 0.0).all()):
+        return 1.0 / np.maximum(sig, _SIGMA_FLOOR_MM) ** 2, np.ones(sig.shape[0], dtype=bool)
+    known = np.asarray(np.all((sig > 0.0) | ~used, axis=1), dtype=bool)
+    inv_var = 1.0 / np.where(sig > 0.0, np.maximum(sig, _SIGMA_FLOOR_MM), 1.0) ** 2
+    return np.where(used, np.where(known[:, None], inv_var, 1.0), 0.0), known
 
 
 # The identity's body-frame system in :func:`identify`'s order: τ, then ω_z, ω_x, ω_y
