@@ -432,10 +432,10 @@ def _surfaces_only(nrm: F64, used: Bool) -> bool:
 @functools.cache
 def _kernels() -> ModuleType | None:
     """:mod:`~correct.solvers.surface_jit` (compiled on first use, cached on disk), or
-    None without numba."""
+    None without numba or a place for its cache (numba refuses a cached kernel then)."""
     try:
         from correct.solvers import surface_jit
-    except ImportError:  # pragma: no cover - numba is a dependency; a platform without it
+    except (ImportError, RuntimeError):  # pragma: no cover - numba is a dependency
         return None
     return surface_jit
 
