@@ -224,10 +224,11 @@ def _spans(
 
     ``buf64`` and ``lits64`` are the 8-byte words at every byte offset of ``buf`` and
     of ``lits`` padded with 8 zero bytes (:func:`_words`): literals are compared a word
-    at a time (a literal shorter than 8 bytes as the first bytes of one), digits are
-    read 8 at a time (:func:`_lead_digits`, :func:`_digits_value`), bytes one by one only
-    in a payload's last 7. Plain Python (the kernel's source, compiled by
-    :func:`kernel`); every read is inside the payload."""
+    at a time (a literal shorter than 8 bytes as the first bytes of one), a fraction's
+    digits 8 at a time (:func:`_lead_digits`, :func:`_digits_value`; byte by byte in a
+    payload's last 7), an integer part's (short, as a rule) byte by byte. Plain Python
+    (the kernel's source, compiled by :func:`kernel`); every read is inside the
+    payload."""
     n_slow = 0
     nv = kinds.size
     ref_s = -1  # the first frame id seen: its start and width
@@ -304,20 +305,7 @@ def _spans(
             if q < e and buf[q] == 48:  # '0'
                 q += 1
             elif q < e and 49 <= buf[q] <= 57:
-                while q + 8 <= e:  # 8 bytes at a time, inside the payload
-                    word = buf64[q]
-                    k = _lead_digits(word)
-                    if k == 0:
-                        break
-                    keep = min(k, 19 - nd) if nd < 19 else 0
-                    if keep > 0:
-                        m = m * _P10U[keep] + _digits_value(word, keep)
-                    exp10 += k - keep
-                    nd += k
-                    q += k
-                    if k < 8:
-                        break
-                while q < e and 48 <= buf[q] <= 57:  # the payload's last bytes
+                while q < e and 48 <= buf[q] <= 57:  # (short, as a rule: byte by byte)
                     if nd < 19:
                         m = m * _TEN + np.uint64(int(buf[q]) - 48)
                     else:
