@@ -112,6 +112,7 @@ from correct.solvers.surface_linalg import (
 from correct.solvers.surface_model import (
     _NEAR_ATOL,
     _NORMAL_MIN,
+    _STEP_ATOL,
     _augmented,
     _body_step,
     _converged,
@@ -464,8 +465,8 @@ def _free_fit_compiled(
     pk, ep = np.empty((n, k, 7)), np.empty((n, 3, 3))
     wsum, radius, centre, step = np.empty(n), np.empty(n), np.empty((n, 3)), np.empty((n, 6))
     singular, determined = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
-    if kernels.start_kernel(nom, meas, nrm, w, rank_tol, pk, ep, wsum, radius, centre, step,
-                            singular, determined):  # fmt: skip
+    if kernels.start_kernel(nom, meas, nrm, w, rank_tol, _NORMAL_MIN, pk, ep, wsum, radius,
+                            centre, step, singular, determined):  # fmt: skip
         raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
     fail = singular | ~determined
     x, x_new, moved = np.zeros((n, 6)), np.empty((n, 6)), np.empty(n)
@@ -487,8 +488,8 @@ def _free_fit_compiled(
     x_fin, sigma, condition = np.empty((n, 6)), np.empty((n, 6)), np.empty(n)
     rot, quat, converged = np.empty((n, 3, 3)), np.empty((n, 4)), np.empty(n, dtype=bool)
     kernels.finish_kernel(pk, ep, wsum, radius, centre, x, x_new, params, singular, h_params,
-                          low_params, POWER_STEPS, x_fin, converged, sigma, condition, rot,
-                          quat)  # fmt: skip
+                          low_params, _STEP_ATOL, POWER_STEPS, x_fin, converged, sigma,
+                          condition, rot, quat)  # fmt: skip
     fail |= singular | ~converged | ~(moved <= _MOVED_TOL)
     sigma[~known] = np.nan
     bad, reasons = np.zeros(n, dtype=bool), _no_reasons(n)

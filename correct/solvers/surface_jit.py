@@ -35,9 +35,11 @@ _jit = numba.njit(cache=True, nogil=True, boundscheck=False, error_model="numpy"
 _inline = numba.njit(
     cache=True, nogil=True, boundscheck=False, error_model="numpy", inline="always"
 )
-_RTOL = 1e-13  # :func:`~correct.solvers.surface_linalg.factor`'s pivot test
-_STEP_ATOL = 1e-6  # :data:`~correct.solvers.surface_model._STEP_ATOL`
-_NORMAL_MIN = 1e-9  # :data:`~correct.solvers.surface_model._NORMAL_MIN`
+# Constants of the kernels (numba freezes globals into its cached code, and a change in
+# another module would not reach it: the callers pass theirs as arguments, these two are
+# held equal to their plane-code twins by the tests).
+# The pivot test of :func:`~correct.solvers.surface_linalg.factor` (its default ``rtol``).
+_RTOL = 1e-13
 # The identity's body-frame system in identification order (τ, then ω_z, ω_x, ω_y), as
 # :data:`~correct.solvers.surface._TO_ORDER`.
 _TO_ORDER = (3, 4, 5, 2, 0, 1)
@@ -249,6 +251,7 @@ def start_kernel(
     nrm: F64,
     w: F64,
     rank_tol: float,
+    normal_min: float,
     pk: F64,
     ep: F64,
     wsum: F64,
@@ -264,7 +267,7 @@ def start_kernel(
     (:func:`~correct.solvers.surface_model._scale`); the identification of
     :func:`~correct.solvers.surface._all_determined` (the identity's system factored in
     identification order; the greedy pivots of the scaled ``E``) and the first step
-    from the identity. Returns the number of normals of length ``_NORMAL_MIN`` or less
+    from the identity. Returns the number of normals of length ``normal_min`` or less
     (the caller raises)."""
     n, k = w.shape
     rot = np.eye(3)
@@ -284,7 +287,7 @@ def start_kernel(
         for j in range(k):
             x, y, z = nrm[i, j, 0], nrm[i, j, 1], nrm[i, j, 2]
             length = math.sqrt(x * x + y * y + z * z)
-            if not length > _NORMAL_MIN:
+            if not length > normal_min:
                 bad += 1
             wj = w[i, j]
             root = math.sqrt(wj)
@@ -467,6 +470,7 @@ def finish_kernel(
     singular: Bool,
     h_params: F64,
     low_params: F64,
+    step_atol: float,
     power_steps: int,
     x_fin: F64,
     converged: Bool,
@@ -478,7 +482,7 @@ def finish_kernel(
     """Per part: the normal matrix in the parameters at the last evaluation ``x_eval``
     and its factor (``kept``: :func:`step_kernel`'s, with its ``singular`` flags); the
     chord step at ``x_new`` (its gradient, that factor) to ``x_fin`` and whether it is
-    below :data:`_STEP_ATOL` (relative); the sigmas from that factor's inverse (NaN if
+    below ``step_atol`` (relative); the sigmas from that factor's inverse (NaN if
     singular); the condition number of the centred, scaled matrix (inf if singular; the
     power iterations of :func:`~correct.solvers.surface._finish`); the rotation
     ``(n, 3, 3)`` and the quaternion (``w >= 0``) at ``x_fin``."""
@@ -521,7 +525,7 @@ def finish_kernel(
         for a in range(6):
             xf = x_new[i, a] + gp[a]
             x_fin[i, a] = xf
-            ok = ok and abs(gp[a]) <= _STEP_ATOL * (abs(xf) + 1.0)
+            ok = ok and abs(gp[a]) <= step_atol * (abs(xf) + 1.0)
         converged[i] = ok
         # ---- the covariance (L Lᵀ)⁻¹ and the sigmas
         for a in range(6):

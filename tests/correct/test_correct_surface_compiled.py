@@ -155,3 +155,13 @@ def test_small_calls_do_not_load_the_kernels(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(surface, "_kernels", no_kernels)
     args = _touch(surface.KERNEL_AFTER // 100, seed=1)
     assert not lsq_surface(*args).degenerate.any()
+
+
+def test_the_kernels_constants_are_the_plane_codes() -> None:
+    import inspect
+
+    from correct.solvers import surface_jit, surface_linalg
+
+    rtol = inspect.signature(surface_linalg.factor).parameters["rtol"].default
+    assert rtol == surface_jit._RTOL
+    assert list(surface_jit._TO_ORDER) == surface._TO_ORDER
