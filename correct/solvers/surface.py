@@ -34,8 +34,9 @@ offsets (a few 1e-13 mm) and within 1e-6 relative in the sigmas and condition nu
 **Compiled** (:mod:`~correct.solvers.surface_jit`, numba): in a call of
 ``KERNEL_AFTER`` parts or more, a chunk of surface points only (six or more a part, every
 parameter free) takes :func:`_free_fit`'s steps and decisions in per-part kernels,
-part-major, from the inputs as given to the residuals (:func:`_free_fit_compiled`; the
-same numbers to rounding, and the same parts left to the general path).
+part-major, from the inputs as given to the residuals
+(:func:`~correct.solvers.surface_compiled._free_fit_compiled`; the same numbers to
+rounding, and the same parts left to the general path).
 
 **Identifiability** (:func:`~correct.solvers.surface_linalg.identify`): the normal
 matrix at the identity, scaled per unit weight with the rotations times the RMS radius
@@ -62,9 +63,7 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 from collections.abc import Iterable
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -93,8 +92,8 @@ from correct.solvers.fit import (
     free_params,
 )
 from correct.solvers.lsq import lsq6
+from correct.solvers.surface_compiled import _free_fit_compiled, _kernels, _surfaces_only
 from correct.solvers.surface_linalg import (
-    POWER_STEPS,
     argmax0,
     back_substitute,
     centring,
@@ -110,9 +109,11 @@ from correct.solvers.surface_linalg import (
     solve_factored,
 )
 from correct.solvers.surface_model import (
+    _FREE_EVALS,
+    _LAST_ATOL,
+    _MOVED_TOL,
     _NEAR_ATOL,
     _NORMAL_MIN,
-    _STEP_ATOL,
     _augmented,
     _body_step,
     _converged,
@@ -132,21 +133,9 @@ __all__ = ["DEFAULT_RANK_TOL", "dofs_text", "lsq_surface", "robust_surface", "su
 
 DEFAULT_RANK_TOL = 1e-6
 _ITERATIONS = 30
-# The largest last step (rad, or mm over the contacts' RMS radius) after which
-# :func:`_free_fit` takes the sigmas from the normal matrix before it: their relative
-# error is of this order (on the ±1.5°, ±2 mm 3-2-1 shift at most 7e-7). The loop
-# evaluates again unless all but 1/64 of a chunk's parts are that close.
-_MOVED_TOL = 1e-6
 # Parts per chunk: a chunk's (6, 6, n) planes (1.2 MB) stay in the 2 MB L2 cache
 # (8,192, the point solvers' chunk, measured 10 % slower).
 _CHUNK = 4096
-# Evaluations of the normal equations in :func:`_free_fit` before its chord step.
-_FREE_EVALS = 4
-# A relative step after which :func:`_free_fit` expects the next one near (_NEAR_ATOL):
-# Gauss-Newton's error squares each step (3-2-1 from the identity, ±1.5°, ±2 mm: 2.1 mm,
-# 0.16 mm, 1e-4 mm, 3e-13 mm; relative, at most 0.68, 0.13, ...). Only a guess of which
-# factor to compute: a step not near after it is taken in the parameters, as well.
-_LAST_ATOL = 0.3
 # Parts in one call from which chunks of surface points only (3-2-1, ...) are fitted by
 # the compiled kernels (:mod:`~correct.solvers.surface_jit`; the same numbers to
 # rounding): numba's import and the kernels cached on disk cost ~0.5 s once per process
@@ -422,124 +411,6 @@ def _free_fit(
                   x_fin[:3], x_fin[3:], radius, centre, np.zeros(n, dtype=bool),
                   _no_reasons(n), max_condition, (rot_f, axes_f, quat_from_trig(tr)))  # fmt: skip
     return fit, fail
-
-
-def _surfaces_only(nrm: F64, used: Bool) -> bool:
-    """Every feature of the chunk is a surface point (finite normal) and every part uses
-    six or more: the chunks :func:`_free_fit_compiled` fits."""
-    return bool(np.isfinite(nrm).all()) and bool((used.sum(axis=1) >= 6).all())
-
-
-@functools.cache
-def _kernels() -> ModuleType | None:
-    """:mod:`~correct.solvers.surface_jit` (compiled on first use, cached on disk), or
-    None without numba or a place for its cache (numba refuses a cached kernel then)."""
-    try:
-        from correct.solvers import surface_jit
-    except (ImportError, RuntimeError):  # pragma: no cover - numba is a dependency
-        return None
-    return surface_jit
-
-
-def _free_fit_compiled(
-    kernels: ModuleType,
-    nom: F64,
-    meas: F64,
-    sig: F64,
-    nrm: F64,
-    used: Bool,
-    rank_tol: float,
-    max_condition: float | None,
-) -> tuple[PoseFit, Bool]:
-    """:func:`_free_fit` of a chunk of surface points only (:func:`_surfaces_only`; its
-    start is the identity) by the compiled per-part kernels, part-major, with the same
-    chunk decisions: the identity's step and identification, Gauss-Newton steps until
-    they are small (the one after a step below ``_LAST_ATOL`` in the parameters, its
-    factor kept), then at once the chord step, the sigmas and the condition number from
-    the normal matrix of the last evaluation (the chord step in the parameters whatever
-    frame that evaluation's step was solved in: the same to second order in two steps
-    below ``_MOVED_TOL``), and the residuals (:func:`_assemble`'s numbers)."""
-    nom, meas, nrm = (np.ascontiguousarray(a) for a in (nom, meas, nrm))
-    n, k, _ = nom.shape
-    w, known = _weights(sig, used)
-    pk, ep = np.empty((n, k, 7)), np.empty((n, 3, 3))
-    wsum, radius, centre, step = np.empty(n), np.empty(n), np.empty((n, 3)), np.empty((n, 6))
-    singular, determined = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
-    if kernels.start_kernel(nom, meas, nrm, w, rank_tol, _NORMAL_MIN, pk, ep, wsum, radius,
-                            centre, step, singular, determined):  # fmt: skip
-        raise InputShapeError("normal", "unit vectors (or NaN for a point)", "a zero normal")
-    fail = singular | ~determined
-    x, x_new, moved = np.zeros((n, 6)), np.empty((n, 6)), np.empty(n)
-    near, last = np.empty(n, dtype=bool), np.empty(n, dtype=bool)
-    evals = 1
-    params = False  # the last step solved in the parameters, its factor kept
-    h_params, low_params = np.empty((n, 6, 6)), np.empty((n, 6, 6))
-    while True:  # the loop of :func:`_free_fit`
-        kernels.advance_kernel(x, step, singular, radius, _NEAR_ATOL, _LAST_ATOL, x_new, moved,
-                               near, last)  # fmt: skip
-        if evals >= _FREE_EVALS or (
-            near.all() and np.count_nonzero(~(moved <= _MOVED_TOL)) <= n // 64
-        ):
-            break
-        params = bool(last.all())
-        x, x_new = x_new, x
-        kernels.step_kernel(pk, ep, x, params, step, singular, h_params, low_params)
-        evals += 1
-    x_fin, sigma, condition = np.empty((n, 6)), np.empty((n, 6)), np.empty(n)
-    rot, quat, converged = np.empty((n, 3, 3)), np.empty((n, 4)), np.empty(n, dtype=bool)
-    kernels.finish_kernel(pk, ep, wsum, radius, centre, x, x_new, params, singular, h_params,
-                          low_params, _STEP_ATOL, POWER_STEPS, x_fin, converged, sigma,
-                          condition, rot, quat)  # fmt: skip
-    fail |= singular | ~converged | ~(moved <= _MOVED_TOL)
-    sigma[~known] = np.nan
-    bad, reasons = np.zeros(n, dtype=bool), _no_reasons(n)
-    _gate_condition(bad, reasons, condition, max_condition)
-    any_bad = bool(bad.any())
-    if any_bad:  # as :func:`_assemble` has them
-        for a in (x_fin, rot, quat, sigma):
-            a[bad] = np.nan
-    fitted, residual, dist = np.empty((n, k, 3)), np.empty((n, k, 3)), np.empty((n, k))
-    fit_rms, fit_max, chi = np.empty(n), np.empty(n), np.empty(n)
-    kernels.residual_kernel(nom, meas, nrm, rot, x_fin, np.ascontiguousarray(used),
-                            np.ascontiguousarray(sig), _SIGMA_FLOOR_MM, fitted, residual,
-                            dist, fit_rms, fit_max, chi)  # fmt: skip
-    dof = used.sum(axis=1) - 6.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        chi2 = np.where(known & (dof > 0), chi / np.maximum(dof, 1), np.nan)
-    if any_bad:
-        fit_rms[bad] = fit_max[bad] = chi2[bad] = np.nan
-    fit = PoseFit(
-        method=Method.SURFACE,
-        rotation=rot,
-        translation=x_fin[:, 3:],
-        angles=x_fin[:, :3],
-        quat_wxyz=quat,
-        sigma=sigma,
-        degenerate=bad,
-        reason=tuple(np.where(bad, reasons, "").tolist()) if any_bad else ("",) * n,
-        fitted=fitted,
-        residual=residual,
-        residual_mm=dist,
-        fit_rms_mm=fit_rms,
-        fit_max_mm=fit_max,
-        outlier=~used,
-        condition=condition,
-        chi2_reduced=chi2,
-        locked=(),
-        solved=np.repeat(~bad[:, None], 6, axis=1),
-        notes=("",) * n,
-    )
-    return fit, fail
-
-
-def _weights(sig: F64, used: Bool) -> tuple[F64, Bool]:
-    """``(n, k)`` weights of the used features and ``(n,)`` every used sigma known, by
-    :func:`~correct.solvers.surface_model._stats`' rule (part-major)."""
-    if bool(used.all()) and bool((sig > 0.0).all()):
-        return 1.0 / np.maximum(sig, _SIGMA_FLOOR_MM) ** 2, np.ones(sig.shape[0], dtype=bool)
-    known = np.asarray(np.all((sig > 0.0) | ~used, axis=1), dtype=bool)
-    inv_var = 1.0 / np.where(sig > 0.0, np.maximum(sig, _SIGMA_FLOOR_MM), 1.0) ** 2
-    return np.where(used, np.where(known[:, None], inv_var, 1.0), 0.0), known
 
 
 # The identity's body-frame system in :func:`identify`'s order: τ, then ω_z, ω_x, ω_y

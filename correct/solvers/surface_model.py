@@ -23,6 +23,19 @@ _STEP_ATOL = 1e-6
 # the residuals' curvature, is far below _STEP_ATOL).
 _NEAR_ATOL = 1e-3
 _NORMAL_MIN = 1e-9
+# The largest last step (rad, or mm over the contacts' RMS radius) after which the fast
+# path (:func:`~correct.solvers.surface._free_fit`) takes the sigmas from the normal
+# matrix before it: their relative error is of this order (on the ±1.5°, ±2 mm 3-2-1
+# shift at most 7e-7). The loop evaluates again unless all but 1/64 of a chunk's parts
+# are that close.
+_MOVED_TOL = 1e-6
+# Evaluations of the normal equations in the fast path before its chord step.
+_FREE_EVALS = 4
+# A relative step after which the fast path expects the next one near (_NEAR_ATOL):
+# Gauss-Newton's error squares each step (3-2-1 from the identity, ±1.5°, ±2 mm: 2.1 mm,
+# 0.16 mm, 1e-4 mm, 3e-13 mm; relative, at most 0.68, 0.13, ...). Only a guess of which
+# factor to compute: a step not near after it is taken in the parameters, as well.
+_LAST_ATOL = 0.3
 
 
 @dataclass(frozen=True)
