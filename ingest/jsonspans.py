@@ -42,6 +42,11 @@ _SEGS = 2 * _NV  # a message's segments: value 0, bytes to value 1, …, value 9
 
 Kernel = Callable[..., tuple[int, bool]]
 
+# The kernel indexes its arrays with unsigned integers (every index is >= 0): numba
+# then leaves out the negative-index wraparound it adds to each signed index (a compare
+# and a select an access; the kernel measured 24 % faster without them).
+_U = np.uint64
+
 # Eisel-Lemire (as in fast_float and Rust's core::num::dec2flt): the double nearest
 # w * 10**q from the leading 128 bits of 5**q. The constants typed, so that the compiled
 # kernel's integer arithmetic stays in uint64 (numba would take a uint64 mixed with an
@@ -107,9 +112,9 @@ def _lemire(w: np.uint64, q: int, pow5: npt.NDArray[np.uint64]) -> tuple[bool, n
             w = w << np.uint64(k)
             lz += k
     at = 2 * (q - _Q_MIN)
-    hi, lo = _mul128(w, pow5[at])
+    hi, lo = _mul128(w, pow5[_U(at)])
     if (hi & _LOW9) == _LOW9:  # the bits that decide may carry in from the low word
-        hi2, _ = _mul128(w, pow5[at + 1])
+        hi2, _ = _mul128(w, pow5[_U(at + 1)])
         if hi2 > _MAX64 - lo:
             lo = hi2 - (_MAX64 - lo) - _ONE
             hi = hi + _ONE
@@ -227,8 +232,8 @@ def _spans(
     at a time (a literal shorter than 8 bytes as the first bytes of one), a fraction's
     digits 8 at a time (:func:`_lead_digits`, :func:`_digits_value`; byte by byte in a
     payload's last 7), an integer part's (short, as a rule) byte by byte. Plain Python
-    (the kernel's source, compiled by :func:`kernel`); every read is inside the
-    payload."""
+    (the kernel's source, compiled by :func:`kernel`); every read is inside the payload,
+    every index is cast to unsigned (``_U``)."""
     n_slow = 0
     nv = kinds.size
     ref_s = -1  # the first frame id seen: its start and width
@@ -236,32 +241,32 @@ def _spans(
     same = True  # every frame id seen is the first one
     reach = 0  # the furthest any payload so far reaches
     for i in range(first, stop):
-        p = starts[i]
-        e = p + lengths[i]
+        p = starts[_U(i)]
+        e = p + lengths[_U(i)]
         good = p >= reach
         reach = max(reach, e)
         j = 0
         while good:
-            a = lit_off[j]
-            n = lit_off[j + 1] - a
+            a = lit_off[_U(j)]
+            n = lit_off[_U(j + 1)] - a
             if p + n > e:
                 good = False
                 break
             if n >= 8:  # words (``buf64``, ``lits64``: at every byte), the last overlapping
                 t = 0
                 while t + 8 < n:
-                    if buf64[p + t] != lits64[a + t]:
+                    if buf64[_U(p + t)] != lits64[_U(a + t)]:
                         good = False
                         break
                     t += 8
-                if good and buf64[p + n - 8] != lits64[a + n - 8]:
+                if good and buf64[_U(p + n - 8)] != lits64[_U(a + n - 8)]:
                     good = False
             elif p + 8 <= e:  # one word, its first n bytes (``lits64``: padded)
-                if ((buf64[p] ^ lits64[a]) & _TAIL[n]) != _ZERO:
+                if ((buf64[_U(p)] ^ lits64[_U(a)]) & _TAIL[_U(n)]) != _ZERO:
                     good = False
             else:
                 for t in range(n):
-                    if buf[p + t] != lits[a + t]:
+                    if buf[_U(p + t)] != lits[_U(a + t)]:
                         good = False
                         break
             if not good:
@@ -270,18 +275,18 @@ def _spans(
             if j == nv:
                 break
             q = p
-            kind = kinds[j]
-            slow[i, j] = False
+            kind = kinds[_U(j)]
+            slow[_U(i), _U(j)] = False
             if kind == _STR:
-                while q < e and buf[q] != 34:  # '"'
-                    if buf[q] < 32 or buf[q] == 92:  # a control byte, '\\'
+                while q < e and buf[_U(q)] != 34:  # '"'
+                    if buf[_U(q)] < 32 or buf[_U(q)] == 92:  # a control byte, '\\'
                         good = False
                         break
                     q += 1
                 if not good:
                     break
-                vstart[i, j] = p
-                width[i, j] = q - p
+                vstart[_U(i), _U(j)] = p
+                width[_U(i), _U(j)] = q - p
                 if ref_w < 0:
                     ref_s, ref_w = p, q - p
                 elif same:
@@ -289,25 +294,25 @@ def _spans(
                         same = False
                     else:
                         for t in range(ref_w):
-                            if buf[p + t] != buf[ref_s + t]:
+                            if buf[_U(p + t)] != buf[_U(ref_s + t)]:
                                 same = False
                                 break
                 p = q
                 j += 1
                 continue
-            neg = q < e and buf[q] == 45  # '-'
+            neg = q < e and buf[_U(q)] == 45  # '-'
             if neg:
                 q += 1
             m = _ZERO  # the first 19 significant digits, exactly (below 10**19 < 2**64)
             nd = 0  # significant digits, all of them
             exp10 = 0  # the value is m * 10**exp10 while nd <= 19
             special = False
-            if q < e and buf[q] == 48:  # '0'
+            if q < e and buf[_U(q)] == 48:  # '0'
                 q += 1
-            elif q < e and 49 <= buf[q] <= 57:
-                while q < e and 48 <= buf[q] <= 57:  # (short, as a rule: byte by byte)
+            elif q < e and 49 <= buf[_U(q)] <= 57:
+                while q < e and 48 <= buf[_U(q)] <= 57:  # (short, as a rule: byte by byte)
                     if nd < 19:
-                        m = m * _TEN + np.uint64(int(buf[q]) - 48)
+                        m = m * _TEN + np.uint64(int(buf[_U(q)]) - 48)
                     else:
                         exp10 += 1
                     nd += 1
@@ -316,23 +321,23 @@ def _spans(
                 kind == _FLOAT
                 and not neg
                 and q + 3 <= e
-                and buf[q] == 78
-                and buf[q + 1] == 97
-                and buf[q + 2] == 78
+                and buf[_U(q)] == 78
+                and buf[_U(q + 1)] == 97
+                and buf[_U(q + 2)] == 78
             ):
                 q += 3
                 special = True
             elif (
                 kind == _FLOAT
                 and q + 8 <= e
-                and buf[q] == 73
-                and buf[q + 1] == 110
-                and buf[q + 2] == 102
-                and buf[q + 3] == 105
-                and buf[q + 4] == 110
-                and buf[q + 5] == 105
-                and buf[q + 6] == 116
-                and buf[q + 7] == 121
+                and buf[_U(q)] == 73
+                and buf[_U(q + 1)] == 110
+                and buf[_U(q + 2)] == 102
+                and buf[_U(q + 3)] == 105
+                and buf[_U(q + 4)] == 110
+                and buf[_U(q + 5)] == 105
+                and buf[_U(q + 6)] == 116
+                and buf[_U(q + 7)] == 121
             ):
                 q += 8
                 special = True
@@ -340,47 +345,47 @@ def _spans(
                 good = False
                 break
             integer = True
-            if not special and q < e and buf[q] == 46:  # '.'
+            if not special and q < e and buf[_U(q)] == 46:  # '.'
                 q += 1
-                if not (q < e and 48 <= buf[q] <= 57):
+                if not (q < e and 48 <= buf[_U(q)] <= 57):
                     good = False
                     break
                 if nd == 0:  # leading zeros: not significant
-                    while q < e and buf[q] == 48:
+                    while q < e and buf[_U(q)] == 48:
                         exp10 -= 1
                         q += 1
                 while q + 8 <= e:
-                    word = buf64[q]
+                    word = buf64[_U(q)]
                     k = _lead_digits(word)
                     if k == 0:
                         break
                     keep = min(k, 19 - nd) if nd < 19 else 0
                     if keep > 0:
-                        m = m * _P10U[keep] + _digits_value(word, keep)
+                        m = m * _P10U[_U(keep)] + _digits_value(word, keep)
                         exp10 -= keep
                     nd += k
                     q += k
                     if k < 8:
                         break
-                while q < e and 48 <= buf[q] <= 57:
+                while q < e and 48 <= buf[_U(q)] <= 57:
                     if nd < 19:
-                        m = m * _TEN + np.uint64(int(buf[q]) - 48)
+                        m = m * _TEN + np.uint64(int(buf[_U(q)]) - 48)
                         exp10 -= 1
                     nd += 1
                     q += 1
                 integer = False
-            if not special and q < e and (buf[q] == 101 or buf[q] == 69):  # 'e', 'E'
+            if not special and q < e and (buf[_U(q)] == 101 or buf[_U(q)] == 69):  # 'e', 'E'
                 q += 1
-                eneg = q < e and buf[q] == 45
-                if q < e and (buf[q] == 43 or buf[q] == 45):
+                eneg = q < e and buf[_U(q)] == 45
+                if q < e and (buf[_U(q)] == 43 or buf[_U(q)] == 45):
                     q += 1
-                if not (q < e and 48 <= buf[q] <= 57):
+                if not (q < e and 48 <= buf[_U(q)] <= 57):
                     good = False
                     break
                 x = 0
-                while q < e and 48 <= buf[q] <= 57:
+                while q < e and 48 <= buf[_U(q)] <= 57:
                     if x < 100000:
-                        x = 10 * x + (int(buf[q]) - 48)
+                        x = 10 * x + (int(buf[_U(q)]) - 48)
                     q += 1
                 exp10 += -x if eneg else x
                 integer = False
@@ -390,32 +395,32 @@ def _spans(
             if kind == _FLOAT and integer and nd > 308:
                 good = False
                 break
-            c = column[j]
+            c = column[_U(j)]
             if kind == _INT:
                 if nd <= 18:
-                    ints[c, i] = -np.int64(m) if neg else np.int64(m)
+                    ints[_U(c), _U(i)] = -np.int64(m) if neg else np.int64(m)
                 else:
-                    slow[i, j] = True
+                    slow[_U(i), _U(j)] = True
                     n_slow += 1
             elif special or nd > 19:
-                slow[i, j] = True
+                slow[_U(i), _U(j)] = True
                 n_slow += 1
             elif m <= _TWO53 and -22 <= exp10 <= 22:  # Clinger's fast path
                 v = float(m)
-                v = v * pow10[exp10] if exp10 >= 0 else v / pow10[-exp10]
-                floats[c, i] = -v if neg and not (integer and m == _ZERO) else v
+                v = v * pow10[_U(exp10)] if exp10 >= 0 else v / pow10[_U(-exp10)]
+                floats[_U(c), _U(i)] = -v if neg and not (integer and m == _ZERO) else v
             else:
                 exact, bits = _lemire(m, exp10, pow5)
                 if exact:
-                    fbits[c, i] = bits | _SIGN if neg else bits
+                    fbits[_U(c), _U(i)] = bits | _SIGN if neg else bits
                 else:
-                    slow[i, j] = True
+                    slow[_U(i), _U(j)] = True
                     n_slow += 1
-            vstart[i, j] = p
-            width[i, j] = q - p
+            vstart[_U(i), _U(j)] = p
+            width[_U(i), _U(j)] = q - p
             p = q
             j += 1
-        ok[i] = good and p == e
+        ok[_U(i)] = good and p == e
     return n_slow, same and ref_w >= 0
 
 
