@@ -268,13 +268,26 @@ gathers leaner: noise), mixed −3 to +1 % (its lsq6 start is close already; the
 path saves little there). Where 3-2-1's time goes now (line profile):
 statistics 10 %, the identity's system, factor and identification 14 %, the two
 Gauss-Newton evaluations with their solves 29 %, the chord step 7 %, the final
-sines and the quaternion 3 %, sigmas and condition number 25 % (the two 4-step power
-iterations 11 %, the two congruences 8 %, the inverse 4 %), residuals and fit
-statistics 8 %. Every pass is over (k, n) or (6, 6, n) planes and none dominates; the
-300k target needs another third off everything, i.e. fewer passes than the three
-evaluations, the 6×6 inverse and the condition estimate take at least. Tried and not
-kept: chunks of 2,048–8,192 (within the ±10 % noise); a chord step with the previous
-Jacobian's moments (cheaper, but biased by the residuals: mixed offsets moved 1e-9 mm)."""
+sines and the quaternion 3 %, sigmas and condition number 25 %, residuals and fit
+statistics 8 %: every pass over (k, n) or (6, 6, n) planes, none dominant, 204–206k
+parts/s. Hence, in calls of at least 50,000 parts (`surface.KERNEL_AFTER`), chunks
+of surface points only (six or more a part, every parameter free) go through
+compiled per-part kernels (`correct.solvers.surface_jit`, numba, cached on disk:
+~0.5 s to load in a process, ~11 s to compile on a fresh machine): the same first
+step and identification, Gauss-Newton steps, chord step, sigmas, condition numbers
+and residuals, one part at a time with its arrays contiguous (the numpy planes'
+layout read part by part was 1.4–1.8× slower: cache conflicts), the stopping
+decisions per chunk exactly the plane code's. Against the plane code on 39 shifts
+(200k parts each of 3-2-1, 2+1+1, 1d at every range above, locks, unknown sigmas,
+masks, failing and partly determined parts, zero normals, robust_surface): identical
+statuses, reasons, dofs and verdicts; offsets ≤ 4.3e-14 mm / 3.9e-16 rad, residuals
+≤ 1.3e-13 mm, sigmas and condition numbers ≤ 6e-15 relative. Same process, best of
+5, 100k parts, load 3.0: 3-2-1 266,506 → 618,749 parts/s (lsq6 795,168). Where the
+kernels' call goes: first step 19 %, the two step kernels 33 %, the final one 28 %,
+residuals 6 % of the fit; the gather of each chunk into the whole result about 20 %
+of the call. Smaller calls, mixed parts and held parameters run the plane code.
+Tried and not kept: chunks of 2,048–8,192 (within the ±10 % noise); a chord
+step with the previous Jacobian's moments (cheaper, but biased by the residuals: mixed offsets moved 1e-9 mm)."""
     print(body)
     if not args.no_write:
         record_part("speed", body)
