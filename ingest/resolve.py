@@ -305,7 +305,7 @@ class Resolver:
         if not t.size:
             return empty
         try:
-            got = tree.lookup_columns(world, tcp, t)
+            got = tree.lookup_columns(world, tcp, t, last_use=True)  # the tree's last use
         except TfError as exc:
             self._problem(str(exc))
             return empty
@@ -466,7 +466,7 @@ class _LinkStore:
     the decoder (:class:`ingest.cdr_tf.LinkSink`) with their quaternions cleaned
     already. The first reservation takes the channel's message count from the file's
     summary when it is known (pages never written cost nothing); past it, or without
-    it, the store grows by doubling."""
+    it, the store grows fourfold."""
 
     def __init__(self, parent: str, child: str, on_static: bool, expected: int = 0) -> None:
         self.parent, self.child, self.on_static = parent, child, on_static
@@ -483,7 +483,8 @@ class _LinkStore:
         start = self.n + self._moved + sum(self._pending)
         end = start + m
         if end > self.t.size:
-            cap = max(end, 2 * self.t.size, self.expected, 1 << 12)
+            # room never written costs no memory: grow by four, copying seldom
+            cap = max(end, 4 * self.t.size, self.expected, 1 << 12)
             try:
                 t, v = np.empty(cap, np.int64), np.empty((7, cap))
             except MemoryError:  # an expected count too large to reserve

@@ -351,13 +351,18 @@ class TfTree:
             raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
         return self._evaluate(self.chain(world, target), t.astype(np.int64, copy=False))
 
-    def lookup_columns(self, world: str, target: str, t_ns: npt.ArrayLike) -> PoseColumns:
+    def lookup_columns(
+        self, world: str, target: str, t_ns: npt.ArrayLike, *, last_use: bool = False
+    ) -> PoseColumns:
         """:meth:`lookup` as seven contiguous component rows, without the (n, 3) and
-        (n, 4) copies: what a columnar table is built from."""
+        (n, 4) copies: what a columnar table is built from. With ``last_use`` (the
+        tree is not used afterwards) the rows are written over the samples of a link
+        read at its own sample times, when there is one: no fresh (7, n) array."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
             raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
-        return self._compose(self.chain(world, target), t.astype(np.int64, copy=False))
+        chain = self.chain(world, target)
+        return self._compose(chain, t.astype(np.int64, copy=False), last_use=last_use)
 
     def sample_times(self, world: str, target: str) -> I64:
         """The log_times of the dynamic link nearest ``target`` (see the module notes)."""
@@ -413,7 +418,9 @@ class TfTree:
                 if n == 0:
                     continue
                 i, static = n - 1, False
-            out.append(LinkRows(parent, child, d.times[i : i + 1], d.v[:, i : i + 1], static))
+            # copies: the tree's own samples may be written over (lookup_columns)
+            t, v = d.times[i : i + 1].copy(), d.v[:, i : i + 1].copy()
+            out.append(LinkRows(parent, child, t, v, static))
         return out
 
     def static_pose(self, world: str, target: str) -> Pose:
@@ -450,10 +457,12 @@ class TfTree:
         valid, out = self._compose(chain, t)
         return Poses(valid, np.ascontiguousarray(out[:3].T), np.ascontiguousarray(out[3:].T))
 
-    def _compose(self, chain: Chain, t: I64) -> PoseColumns:
+    def _compose(self, chain: Chain, t: I64, *, last_use: bool = False) -> PoseColumns:
         """Compose the chain at ``t``. A dynamic link whose own samples ``t`` are (the
         chain's sample times, or a link published in the same messages) is read as is;
-        the others are interpolated."""
+        the others are interpolated. ``last_use``: see :meth:`lookup_columns` (a chunk
+        of such a link's samples is read before its poses are written over it, and no
+        other chunk reads them)."""
         plan: list[_P | _Dyn] = []
         for step in chain.steps:
             d = self._data[step.parent, step.child]
@@ -468,7 +477,12 @@ class TfTree:
             else:  # consecutive static links fold into one constant before any batch work
                 plan[-1] = _mul(last, p)
         n = len(t)
-        out = np.empty((7, n))
+        own = [
+            p.data.v[:, p.at : p.at + n]
+            for p in plan
+            if isinstance(p, _Dyn) and p.at is not None and p.data.v.strides[1] == p.data.v.itemsize
+        ]
+        out = own[-1] if last_use and own else np.empty((7, n))
         valid = np.ones(n, np.bool_)
         for s in range(0, n, _CHUNK):
             e = min(s + _CHUNK, n)

@@ -561,3 +561,45 @@ def test_from_parts_is_from_table_of_the_same_rows_and_carries_its_tail() -> Non
     via_parts = TfTree.from_parts(whole.tail_parts(cut))
     assert via_table.links == via_parts.links
     assert {lk.kind for lk in via_parts.links} == {LinkKind.STATIC}
+
+
+@pytest.mark.parametrize("inverted", [False, True])
+def test_a_last_use_lookup_writes_over_its_own_link_and_gives_the_same_rows(
+    inverted: bool,
+) -> None:
+    """lookup_columns(last_use=True) composes into the samples of the link read at its
+    own times (no fresh array), bit for bit what the plain lookup gives; the tail taken
+    before is not touched; an interpolated link's samples are never written."""
+    rng = np.random.default_rng(8)
+    arm = moving(rng, 900, 0, 4_000_000)
+    base = moving(rng, 400, -1_000_000, 9_000_000)  # interpolated at the arm's times
+    tool = (np.array([T0]), rng.uniform(-50, 50, 3), quats(rng, 1)[0])
+    table = pa.concat_tables(
+        [
+            rows("world", "base", *base),
+            rows("base", "flange", *arm),
+            rows("flange", "tool0", *tool, topic="/tf_static"),
+        ]
+    )
+    world, target = ("tool0", "world") if inverted else ("world", "tool0")
+    plain, used = TfTree.from_table(table), TfTree.from_table(table)
+    t = plain.sample_times(world, target)
+    want = plain.lookup_columns(world, target, t)
+    cut = int(t[t.size // 2])
+    tail = used.tail_parts(cut)
+    tail_before = [(p.log_time.copy(), p.v.copy()) for p in tail]
+    near = used.chain(world, target).nearest_dynamic
+    assert near is not None
+    own = (near.parent, near.child)
+    other = ("world", "base") if own == ("base", "flange") else ("base", "flange")
+    other_before = used._data[other].v.copy()
+    got = used.lookup_columns(world, target, t, last_use=True)
+    np.testing.assert_array_equal(got.valid, want.valid)
+    np.testing.assert_array_equal(got.v, want.v)
+    # the base link's samples do not cover all the arm's (NaN rows written too)
+    assert want.valid.all() == inverted
+    assert np.shares_memory(got.v, used._data[own].v)  # written over its own samples
+    np.testing.assert_array_equal(used._data[other].v, other_before)
+    for p, (lt, v) in zip(tail, tail_before, strict=True):
+        np.testing.assert_array_equal(p.log_time, lt)
+        np.testing.assert_array_equal(p.v, v)
