@@ -143,15 +143,14 @@ def _lemire(w: np.uint64, q: int, pow5: npt.NDArray[np.uint64]) -> tuple[bool, n
     return True, (np.uint64(power2) << np.uint64(52)) | (mant ^ _HIDDEN)
 
 
+# Digits 8 at a time in a word (SWAR): each byte's '0', 0x7F and 0x76 (whose sum with a
+# byte's low 7 bits sets its top bit past '9'), the top bits; pairs' and quads' lanes.
 _H30 = np.uint64(0x3030303030303030)
-_HF0 = np.uint64(0xF0F0F0F0F0F0F0F0)
-_H06 = np.uint64(0x0606060606060606)
 _H7F = np.uint64(0x7F7F7F7F7F7F7F7F)
 _H76 = np.uint64(0x7676767676767676)
 _H80 = np.uint64(0x8080808080808080)
 _L8 = np.uint64(0x00FF00FF00FF00FF)
 _L16 = np.uint64(0x0000FFFF0000FFFF)
-_L32 = _LO32
 _TAIL = np.asarray([(1 << (8 * r)) - 1 for r in range(8)], dtype=np.uint64)  # r low bytes
 _P10U = np.asarray([10**k for k in range(9)], dtype=np.uint64)
 
@@ -183,7 +182,7 @@ def _digits_value(word: np.uint64, k: int) -> np.uint64:
     v = (word << s) - (_H30 << s)
     v = (v * _TEN + (v >> np.uint64(8))) & _L8
     v = (v * np.uint64(100) + (v >> np.uint64(16))) & _L16
-    return (v * np.uint64(10000) + (v >> _S32)) & _L32
+    return (v * np.uint64(10000) + (v >> _S32)) & _LO32
 
 
 def _spans(

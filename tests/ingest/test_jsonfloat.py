@@ -267,3 +267,43 @@ def test_hand_picked_floats() -> None:
         "7.2057594037927933e16", "1e22", "1e-22", "4.35e-22", "1e-23", "3.0517578125e-05",
     ]  # fmt: skip
     assert check(cases)[1] == 0  # none left to Arrow
+
+
+def test_digit_words() -> None:
+    """The kernel's 8-digits-a-word helpers (compiled and plain Python) against counting
+    and ``int``: words of k digits then any bytes, the neighbours of '0' and '9' and the
+    digits with the top bit set among them."""
+    import numba
+
+    assert jsonspans.kernel() is not None  # registers the helpers for compiled callers
+
+    @numba.njit
+    def many(words, lead, value):  # type: ignore[no-untyped-def]
+        for i in range(words.size):
+            lead[i] = jsonspans._lead_digits(words[i])
+            if lead[i]:
+                value[i] = jsonspans._digits_value(words[i], lead[i])
+
+    rng = random.Random(5)
+    near = b"/:\x00\xff\xb0\xb9\xba\xaf" + bytes(range(0x30, 0x3A))
+    texts = []
+    for _ in range(20_000):
+        k = rng.randint(0, 8)
+        head = bytes(rng.choice(b"0123456789") for _ in range(k))
+        tail = bytes(
+            rng.choice(near) if rng.random() < 0.5 else rng.randrange(256) for _ in range(8 - k)
+        )
+        texts.append(head + tail)
+    words = np.asarray([int.from_bytes(t, "little") for t in texts], dtype=np.uint64)
+    lead = np.zeros(words.size, dtype=np.int64)
+    value = np.zeros(words.size, dtype=np.uint64)
+    many(words, lead, value)
+    want = [len(t) - len(t.lstrip(b"0123456789")) for t in texts]
+    assert lead.tolist() == want
+    for i, t in enumerate(texts):
+        if want[i]:
+            assert int(value[i]) == int(t[: want[i]])
+        if i % 20 == 0:  # the plain-Python source
+            assert jsonspans._lead_digits(words[i]) == want[i]
+            if want[i]:
+                assert jsonspans._digits_value(words[i], want[i]) == value[i]
