@@ -176,6 +176,8 @@ class RawLog:
     pending: dict[int, list[Piece]] = field(default_factory=dict)
     # messages per channel id as the file's summary states them: a hint, never trusted
     expected: dict[int, int] = field(default_factory=dict)
+    size: int = 0  # bytes in the file
+    walked: int = 0  # ... walked so far (at the last yield of walk)
 
     def add_messages(
         self, buf: npt.NDArray[np.uint8], channel: I64, log_time: I64, start: I64, length: I64
@@ -312,6 +314,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
     if mm[: len(_MAGIC)] != _MAGIC:
         raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
     raw.expected = fs.channel_message_counts(mm, size)
+    raw.size = size
     pos = len(_MAGIC)
     chunk: bytes | None = None
     chunk_start = 0
@@ -370,6 +373,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
                 released = pos - pos % mmap.PAGESIZE
                 if op == fs.OP_CHUNK:  # decompressed (GIL released) while the last decodes
                     ahead = _pool().submit(fs.decompress_chunk, mm, body, length)
+                raw.walked = pos
                 yield flushed
                 flushed = None
             lost_reason = None
@@ -401,6 +405,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
             raw.problems.append(f"malformed record (opcode 0x{op:02x}) at byte {pos}: {exc}")
         pos = end
     flush()
+    raw.walked = size
     if flushed is not None:
         yield flushed
     raw.finish()
@@ -559,10 +564,10 @@ class LogReader:
                 acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
                 if resolver is not None and acc.role is Role.TRANSFORM and acc.decoder is None:
                     acc.tf_sink = resolver.tf_sink
-                    if cid in raw.expected:  # room for the channel's samples at once
-                        topic = channel.topic
-                        n = resolver.expected.get(topic, 0) + raw.expected[cid]
-                        resolver.expected[topic] = n
+                    # room for the channel's samples at once: the summary's count, else
+                    # a guess from the share of the file walked so far
+                    n = raw.expected.get(cid) or _guess_total(raw, sum(p[1].size for p in pieces))
+                    resolver.expected[channel.topic] = resolver.expected.get(channel.topic, 0) + n
             table = acc.feed(pieces)
             if table is None or acc.role is None or not table.num_rows:
                 return
@@ -638,6 +643,13 @@ class LogReader:
         assert self.report is not None
         tables = {role: _concat_sorted(role, chunks) for role, chunks in parts.items()}
         return IngestResult(tables, self.report)
+
+
+def _guess_total(raw: RawLog, seen: int) -> int:
+    """A channel's messages in the whole file, from the ``seen`` ones in the part walked
+    (a capacity hint for a file without a summary; a quarter more, for uneven chunks)."""
+    share = raw.walked / raw.size if raw.size else 1.0
+    return int(seen / max(share, 1e-3) * 1.25)
 
 
 def _latest_start(events: list[pa.Table], after: int, not_after: int) -> int | None:

@@ -77,3 +77,24 @@ def test_a_lying_count_changes_nothing_read(cell: CellLog, tmp_path: Path, claim
     for role in Role:
         assert got.tables[role].equals(want.tables[role]), role
     assert got.report.topics == want.report.topics
+
+
+def test_without_a_summary_the_stores_guess_and_read_the_same(
+    cell: CellLog, tmp_path: Path
+) -> None:
+    """A log cut just before its summary (a recorder killed after its last chunk) has
+    no counts: the TF stores guess from the share of the file walked, and every table
+    is what the whole file gives."""
+    mapping = load_settings(cell.config_path).mapping
+    want = read_log(cell.log_path, mapping)
+    data = cell.log_path.read_bytes()
+    (summary_start,) = struct.unpack_from("<Q", data, len(data) - 8 - 29 + 9)
+    assert 0 < summary_start < len(data)
+    cut = tmp_path / "no-summary.mcap"
+    cut.write_bytes(data[:summary_start])
+    assert _counts(cut) == {}
+    got = read_log(cut, mapping)
+    assert got.report.truncated
+    assert want.tables[Role.TCP_POSE].num_rows > 0
+    for role in Role:
+        assert got.tables[role].equals(want.tables[role]), role
