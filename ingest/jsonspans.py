@@ -219,7 +219,7 @@ def _spans(
     (``sys.get_int_max_str_digits``, 640 at least), where Arrow would give inf.
 
     Exact here: an integer of up to 18 digits; a float whose digits (leading zeros
-    dropped) are at most 19, an integer M < 10**19 with a power of ten E: when M < 2**53
+    dropped) are at most 19, an integer M < 10**19 with a power of ten E: when M <= 2**53
     and ``|E| <= 22``, M and 10**|E| are exact doubles and one multiplication or
     division rounds once (Clinger's fast path), else :func:`_lemire` (``pow5``); both
     give Python's correctly rounded ``float``. ``fbits`` is ``floats`` as uint64 words
