@@ -20,6 +20,7 @@ Layout after the 4-byte encapsulation header (CDR alignment counts from there)::
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections import Counter
 from collections.abc import Callable
@@ -29,6 +30,7 @@ import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
 
+from . import cdr_tf_kernel as ck
 from . import wellknown as wk
 from .arrowbuild import empty_table, numbers, strings_of
 from .fastscan import gather_rows
@@ -361,10 +363,106 @@ def _slot(f64: F64, b: int, v: F64) -> tuple[Bool, Bool]:
     return fail, finite
 
 
+class _Checks(NamedTuple):
+    """A layout as the compiled pass reads it: its checked words and each transform's
+    values, as payload offsets."""
+
+    at: I64
+    mask: U64
+    want: U64
+    values_at: I64
+
+
+@functools.lru_cache(maxsize=256)
+def _checks(layout: _Layout) -> _Checks:
+    words = _words(layout)
+    return _Checks(
+        _HEAD + 8 * np.asarray(words.cols, np.int64),
+        np.asarray(words.mask, np.uint64),
+        np.asarray(words.want, np.uint64),
+        np.asarray(layout.values_at, np.int64),
+    )
+
+
+def _sink_compiled(
+    piece: Piece,
+    sink_for: Callable[[str, str], LinkSink],
+    known: Layouts | None,
+    lost: Counter[str],
+    run: ck.Kernel,
+) -> I64:
+    """:func:`_layouts` and the sink path of :func:`decode_tf_links` for one piece in one
+    compiled pass a layout (``ingest.cdr_tf_kernel``): the same messages fit, are kept
+    or lost, in the same order, with the same values. Returns the messages no layout
+    describes."""
+    buf, starts, lengths, log_times = piece
+    known = Layouts() if known is None else known
+    shape = (max(buf.size - 7, 0),)  # the 8 bytes at every offset, unaligned views
+    f8 = np.ndarray(shape=shape, dtype="<f8", buffer=buf, strides=(1,))
+    w8 = np.ndarray(shape=shape, dtype="<u8", buffer=buf, strides=(1,))
+    todo = np.ones(starts.size, bool)
+    odd: list[int] = []
+    left = np.arange(starts.size)
+    for _ in range(MAX_LAYOUTS + MAX_ODD):
+        if left.size == 0:
+            break
+        i = int(left[0])
+        got = known.of(buf[starts[i] : starts[i] + lengths[i]].tobytes())
+        if got is None:
+            odd.append(i)
+            todo[i] = False
+            left = left[1:]
+            continue
+        layout = got[0]
+        same = left[lengths[left] == layout.size]
+        at = starts[same]
+        if int(at.max()) + layout.size > buf.size:  # not within its buffer: a caller bug
+            raise ValueError("TF message past the end of its buffer")
+        c = _checks(layout)
+        out_t = np.empty(same.size, np.int64)
+        out_v = np.empty((7 * c.values_at.size, same.size))
+        status = np.empty(same.size, np.int8)
+        times = log_times[same]
+        k = run(
+            buf,
+            f8,
+            w8,
+            at,
+            c.at,
+            c.mask,
+            c.want,
+            c.values_at,
+            times,
+            wk.MM_PER_M,
+            _UNIT_TOL,
+            out_t,
+            out_v,
+            status,
+        )
+        for j, (parent, child) in enumerate(layout.links):  # in slot order, as the blocks
+            sink = sink_for(parent, child)
+            rt, rv = sink.reserve(k)
+            rt[...] = out_t[:k]
+            rv[...] = out_v[7 * j : 7 * j + 7, :k]
+            sink.commit(k, None)
+        if k < same.size:
+            lost["non-finite coordinates"] += int(np.count_nonzero(status == ck.NON_FINITE))
+            lost["orientation is not a unit quaternion"] += int(
+                np.count_nonzero(status == ck.NOT_UNIT)
+            )
+        todo[same[status != ck.NO_FIT]] = False
+        left = left[todo[left]]
+    if not odd and left.size == 0:
+        return left
+    return np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
+
+
 def decode_tf_links(
     pieces: list[Piece] | tuple[Piece, ...],
     sink_for: Callable[[str, str], LinkSink] | None = None,
     known: Layouts | None = None,
+    *,
+    compiled: bool = True,
 ) -> tuple[list[LinkBlock], Counter[str], list[Piece]]:
     """:func:`decode_tf_columnar` for a TF tree alone (``ingest.tf.TfTree.from_parts``):
     each link's samples as they sit in the messages of a layout, with no TRANSFORMS
@@ -374,13 +472,22 @@ def decode_tf_links(
     With ``sink_for`` the samples are written straight into each link's sink instead
     (in the order the blocks would come), their quaternions cleaned once more as the
     tree cleans them (``ingest.tf.clean_quaternions``, while they are in cache), and no
-    blocks come back. ``known``: the channel's layouts so far."""
+    blocks come back; ``compiled``: in one compiled pass a layout when numba is there
+    (``ingest.cdr_tf_kernel``: the same values, bit for bit). ``known``: the channel's
+    layouts so far."""
     blocks: list[LinkBlock] = []
     rest: list[Piece] = []
     lost: Counter[str] = Counter()
+    run = ck.kernel() if compiled and sink_for is not None else None
     for piece in pieces:
-        found, left = _layouts(piece, known)
         log_times = piece[3]
+        if run is not None and sink_for is not None:
+            left = _sink_compiled(piece, sink_for, known, lost, run)
+            if left.size:
+                buf, starts, lengths, _ = piece
+                rest.append((buf, starts[left], lengths[left], log_times[left]))
+            continue
+        found, left = _layouts(piece, known)
         for f in found:
             f64 = f.rows.view("<f8")
             m = f.hit.size

@@ -464,9 +464,9 @@ class _LinkStore:
     """One link's samples from one kind of topic, in arrival order, as the tree reads
     them: log times (cap,) and values (7, cap), each row contiguous, filled in place by
     the decoder (:class:`ingest.cdr_tf.LinkSink`) with their quaternions cleaned
-    already. The first reservation takes the channel's message count from the file's
-    summary when it is known (pages never written cost nothing); past it, or without
-    it, the store grows fourfold."""
+    already. Once a link outgrows its first room, the store takes the channel's
+    expected message count at once (the file summary's, or the reader's guess: pages
+    never written cost nothing); past that it grows fourfold."""
 
     def __init__(self, parent: str, child: str, on_static: bool, expected: int = 0) -> None:
         self.parent, self.child, self.on_static = parent, child, on_static
@@ -483,8 +483,10 @@ class _LinkStore:
         start = self.n + self._moved + sum(self._pending)
         end = start + m
         if end > self.t.size:
-            # room never written costs no memory: grow by four, copying seldom
-            cap = max(end, 4 * self.t.size, self.expected, 1 << 12)
+            # Room never written costs no memory: grow by four, copying seldom; the
+            # expected count once a link has outgrown its first room (a link seldom
+            # published beside busy ones keeps small rows, not huge pages per row)
+            cap = max(end, 4 * self.t.size, self.expected if self.t.size else 1 << 12)
             try:
                 t, v = np.empty(cap, np.int64), np.empty((7, cap))
             except MemoryError:  # an expected count too large to reserve

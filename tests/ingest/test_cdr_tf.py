@@ -224,11 +224,16 @@ def _pieces(path: Path, cuts: int = 3) -> list[Any]:
     ]
 
 
-def test_sinks_hold_the_blocks_cleaned_in_their_order(tmp_path: Path) -> None:
+@pytest.mark.parametrize("compiled", [True, False])
+def test_sinks_hold_the_blocks_cleaned_in_their_order(tmp_path: Path, compiled: bool) -> None:
     """decode_tf_links into the resolver's link stores (a store reserved small, so that
-    it grows mid-piece; a layout that holds one link twice; lost messages among them)
-    keeps each link's samples in the order and with the values of the blocks, cleaned
-    as the tree cleans them; the tree built from the stores is the blocks' tree."""
+    it grows mid-piece; a layout that holds one link twice; lost messages among them),
+    in one compiled pass a layout or column-wise, keeps each link's samples in the
+    order and with the values of the blocks, cleaned as the tree cleans them; the tree
+    built from the stores is the blocks' tree."""
+    from ingest import cdr_tf_kernel
+
+    assert cdr_tf_kernel.kernel() is not None  # numba is a dependency
     from ingest.cdr_tf import Layouts
     from ingest.resolve import _LinkStore
     from ingest.tf import LinkRows, TfTree, clean_quaternions
@@ -266,7 +271,7 @@ def test_sinks_hold_the_blocks_cleaned_in_their_order(tmp_path: Path) -> None:
     known = Layouts()
     sunk, lost_s, rest_s = [], Counter[str](), []
     for piece in pieces:  # one call a piece, as the reader makes them
-        b, lo, re = decode_tf_links([piece], sink_for, known)
+        b, lo, re = decode_tf_links([piece], sink_for, known, compiled=compiled)
         sunk += b
         lost_s.update(lo)
         rest_s += re
