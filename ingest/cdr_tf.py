@@ -462,7 +462,7 @@ def decode_tf_links(
     sink_for: Callable[[str, str], LinkSink] | None = None,
     known: Layouts | None = None,
     *,
-    compiled: bool = True,
+    compiled: bool | None = False,
 ) -> tuple[list[LinkBlock], Counter[str], list[Piece]]:
     """:func:`decode_tf_columnar` for a TF tree alone (``ingest.tf.TfTree.from_parts``):
     each link's samples as they sit in the messages of a layout, with no TRANSFORMS
@@ -472,13 +472,17 @@ def decode_tf_links(
     With ``sink_for`` the samples are written straight into each link's sink instead
     (in the order the blocks would come), their quaternions cleaned once more as the
     tree cleans them (``ingest.tf.clean_quaternions``, while they are in cache), and no
-    blocks come back; ``compiled``: in one compiled pass a layout when numba is there
-    (``ingest.cdr_tf_kernel``: the same values, bit for bit). ``known``: the channel's
-    layouts so far."""
+    blocks come back. ``compiled``: the sink path in one compiled pass a layout
+    (``ingest.cdr_tf_kernel``: the same values, bit for bit) — True waits for the
+    kernel to load, None takes it once it has loaded in the background (column-wise
+    until then), False never; column-wise too without numba. ``known``: the
+    channel's layouts so far."""
     blocks: list[LinkBlock] = []
     rest: list[Piece] = []
     lost: Counter[str] = Counter()
-    run = ck.kernel() if compiled and sink_for is not None else None
+    run = None
+    if sink_for is not None and compiled is not False:
+        run = ck.kernel() if compiled else ck.kernel_soon()
     for piece in pieces:
         log_times = piece[3]
         if run is not None and sink_for is not None:

@@ -19,13 +19,15 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Final, cast
 
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["KEPT", "NON_FINITE", "NOT_UNIT", "NO_FIT", "kernel"]
+__all__ = ["KEPT", "NON_FINITE", "NOT_UNIT", "NO_FIT", "kernel", "kernel_soon"]
 
 NO_FIT: Final = 0
 KEPT: Final = 1
@@ -117,13 +119,64 @@ def _fit_and_decode(
     return kept
 
 
-@functools.cache
+_lock = threading.Lock()
+_loading: list[Future[Kernel | None]] = []
+
+
+def kernel_soon() -> Kernel | None:
+    """The compiled kernel once it is loaded, else None: the first call starts loading
+    it on a thread of its own (numba's import and the cached code: ~0.5 s, once a
+    process), so that a read goes on column-wise meanwhile."""
+    with _lock:
+        if not _loading:
+            _loading.append(ThreadPoolExecutor(1, thread_name_prefix="tf-kernel").submit(kernel))
+    loading = _loading[0]
+    if not loading.done() or loading.exception() is not None:
+        return None  # column-wise meanwhile (and if it cannot load: the reference path)
+    return loading.result()
+
+
 def kernel() -> Kernel | None:
-    """:func:`_fit_and_decode` compiled (cached on disk next to this module), or None
-    without numba. numpy's error model: a zero quaternion gives NaN, as in numpy."""
+    """:func:`_fit_and_decode` compiled (cached on disk next to this module) and loaded
+    for the argument types a read passes, or None without numba. numpy's error model:
+    a zero quaternion gives NaN, as in numpy."""
+    with _compiling:  # the loading thread and a caller at once: one load
+        return _compiled()
+
+
+_compiling = threading.Lock()
+
+
+@functools.cache
+def _compiled() -> Kernel | None:
     try:
         import numba
     except ImportError:  # pragma: no cover - numba is a dependency; a platform without it
         return None
-    compiled = numba.njit(nogil=True, cache=True, boundscheck=False, error_model="numpy")
-    return cast(Kernel, compiled(_fit_and_decode))
+    run = cast(
+        Kernel,
+        numba.njit(nogil=True, cache=True, boundscheck=False, error_model="numpy")(_fit_and_decode),
+    )
+    # load (or compile) it now, for the types of a read: a chunk's read-only bytes and
+    # their unaligned views, index and output arrays of the reader's own making
+    buf = np.frombuffer(bytes(16), np.uint8)
+    f8 = np.ndarray(shape=(9,), dtype="<f8", buffer=buf, strides=(1,))
+    w8 = np.ndarray(shape=(9,), dtype="<u8", buffer=buf, strides=(1,))
+    i64, u64 = np.zeros(0, np.int64), np.zeros(0, np.uint64)
+    run(
+        buf,
+        f8,
+        w8,
+        i64,
+        i64,
+        u64,
+        u64,
+        i64,
+        i64,
+        1.0,
+        1.0,
+        i64,
+        np.zeros((0, 0)),
+        np.zeros(0, np.int8),
+    )
+    return run

@@ -55,6 +55,9 @@ Bool = npt.NDArray[np.bool_]
 
 NOMINAL_NOTE_MM: Final = 1e-6
 _MAX_EXPECTED: Final = 1 << 25  # samples a store reserves at most on the summary's word
+# TF messages on a channel from which its decoding is compiled (ingest.cdr_tf_kernel):
+# numba's ~0.5 s load, once a process, against ~0.1-0.2 us saved a message
+_COMPILED_FROM: Final = 1_000_000
 _SEP: Final = "\x00"
 _XYZ: Final = ("x", "y", "z")
 
@@ -226,7 +229,9 @@ class Resolver:
             return store
 
         known = self._layouts.setdefault(topic, Layouts())
-        _, lost, rest = decode_tf_links(pieces, sink_for, known)
+        # compiled (once loaded) for a channel large enough to pay numba's load
+        compiled = None if expected >= _COMPILED_FROM else False
+        _, lost, rest = decode_tf_links(pieces, sink_for, known, compiled=compiled)
         return lost, rest
 
     def _tree(self, tf: pa.Table, ahead: pa.Table | None, cut: int | None) -> TfTree:

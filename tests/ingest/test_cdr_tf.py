@@ -312,3 +312,17 @@ def test_sinks_hold_the_blocks_cleaned_in_their_order(tmp_path: Path, compiled: 
     np.testing.assert_array_equal(
         a.lookup_columns("map", "odom", t).v, b.lookup_columns("map", "odom", t).v
     )
+
+
+def test_the_kernel_loads_in_the_background_for_reads_that_go_on_meanwhile() -> None:
+    """kernel_soon gives nothing until the kernel has loaded, then the same kernel."""
+    import time
+
+    from ingest import cdr_tf_kernel
+
+    want = cdr_tf_kernel.kernel()
+    assert want is not None
+    deadline = time.monotonic() + 60
+    while (got := cdr_tf_kernel.kernel_soon()) is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert got is want
