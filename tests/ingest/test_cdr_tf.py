@@ -326,3 +326,66 @@ def test_the_kernel_loads_in_the_background_for_reads_that_go_on_meanwhile() -> 
     while (got := cdr_tf_kernel.kernel_soon()) is None and time.monotonic() < deadline:
         time.sleep(0.01)
     assert got is want
+
+
+def test_compiled_and_column_wise_sinks_agree_on_hostile_messages(tmp_path: Path) -> None:
+    """Names of the same length that differ, zero and NaN quaternions, translations that
+    overflow in mm, corrupted counts and names: the compiled pass keeps, loses (with
+    the same reasons) and leaves to the per-message decoder exactly what the
+    column-wise path does, with the same values bit for bit."""
+    from ingest.cdr_tf import Layouts
+    from ingest.resolve import _LinkStore
+
+    rng = np.random.default_rng(13)
+    msgs: list[tuple[str, int, list[dict[str, Any]]]] = []
+    for i in range(600):
+        t = T0 + i * 4_000_000
+        child = ("link_a", "link_b", "link_c")[i % 3]  # same length, other names
+        q = _unit(rng)
+        xyz = list(rng.normal(size=3))
+        if i % 17 == 0:
+            q = [0.0, 0.0, 0.0, 0.0]
+        if i % 23 == 0:
+            q[2] = float("nan")
+        if i % 29 == 0:
+            xyz[1] = 1e306  # finite in m, inf in mm
+        if i % 31 == 0:
+            xyz[0] = float("-inf")
+        arm = [
+            _tf("base_link", child, t, xyz, q),
+            _tf(child, "flange", t, rng.normal(size=3), _unit(rng)),
+        ]
+        msgs.append(("/tf", t, arm if i % 5 else arm[:1]))
+    path = tmp_path / "tf.mcap"
+    _write(path, msgs)
+    pieces = _pieces(path, cuts=4)
+    corrupt = []
+    for buf, starts, lengths, times in pieces:  # bytes flipped in counts and names
+        b = buf.copy()
+        for s in starts[rng.choice(starts.size, 25, replace=False)].tolist():
+            b[s + int(rng.integers(4, 40))] ^= 0xFF
+        corrupt.append((b, starts, lengths, times))
+
+    def run(compiled: bool) -> tuple[Any, ...]:
+        stores: dict[tuple[str, str], _LinkStore] = {}
+
+        def sink_for(parent: str, child: str) -> _LinkStore:
+            return stores.setdefault((parent, child), _LinkStore(parent, child, False, 100))
+
+        known, lost, rest = Layouts(), Counter[str](), []
+        for piece in corrupt:
+            b, lo, re = decode_tf_links([piece], sink_for, known, compiled=compiled)
+            assert b == []
+            lost.update(lo)
+            rest += [r[1].tolist() for r in re]
+        return {k: s.rows(owned=False) for k, s in stores.items()}, lost, rest
+
+    got, lost, rest = run(True)
+    want, lost_w, rest_w = run(False)
+    assert lost == lost_w
+    assert lost["non-finite coordinates"] > 0 and lost["orientation is not a unit quaternion"] > 0
+    assert rest == rest_w and sum(map(len, rest)) > 0
+    assert got.keys() == want.keys()
+    for k in got:
+        np.testing.assert_array_equal(got[k].log_time, want[k].log_time)
+        np.testing.assert_array_equal(got[k].v, want[k].v)
