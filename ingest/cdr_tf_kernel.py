@@ -22,10 +22,12 @@ import math
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from typing import Final, cast
+from typing import Any, Final, cast
 
 import numpy as np
 import numpy.typing as npt
+
+from . import tf
 
 __all__ = ["KEPT", "NON_FINITE", "NOT_UNIT", "NO_FIT", "kernel", "kernel_soon"]
 
@@ -41,6 +43,7 @@ F64 = npt.NDArray[np.float64]
 
 U64 = npt.NDArray[np.uint64]
 
+ComposeKernel = Callable[[I64, I64, I64, F64, F64, F64, F64, I64, F64, F64], None]
 Kernel = Callable[[U8, F64, U64, I64, I64, U64, U64, I64, I64, float, float, I64, F64, I8], int]
 
 
@@ -120,20 +123,30 @@ def _fit_and_decode(
 
 
 _lock = threading.Lock()
-_loading: list[Future[Kernel | None]] = []
+_loading: list[Future[tuple[Kernel | None, ComposeKernel | None]]] = []
+
+
+def _load_both() -> tuple[Kernel | None, ComposeKernel | None]:
+    return kernel(), compose_kernel()
+
+
+def _loaded() -> tuple[Kernel | None, ComposeKernel | None]:
+    """Both kernels once loaded, else Nones: the first call starts loading them on a
+    thread of their own (numba's import and the cached code: ~0.5 s, once a process),
+    so that a read goes on with numpy meanwhile."""
+    with _lock:
+        if not _loading:
+            pool = ThreadPoolExecutor(1, thread_name_prefix="tf-kernels")
+            _loading.append(pool.submit(_load_both))
+    loading = _loading[0]
+    if not loading.done() or loading.exception() is not None:
+        return None, None  # numpy meanwhile (and if they cannot load: the reference path)
+    return loading.result()
 
 
 def kernel_soon() -> Kernel | None:
-    """The compiled kernel once it is loaded, else None: the first call starts loading
-    it on a thread of its own (numba's import and the cached code: ~0.5 s, once a
-    process), so that a read goes on column-wise meanwhile."""
-    with _lock:
-        if not _loading:
-            _loading.append(ThreadPoolExecutor(1, thread_name_prefix="tf-kernel").submit(kernel))
-    loading = _loading[0]
-    if not loading.done() or loading.exception() is not None:
-        return None  # column-wise meanwhile (and if it cannot load: the reference path)
-    return loading.result()
+    """The compiled decoding once it has loaded in the background (:func:`_loaded`)."""
+    return _loaded()[0]
 
 
 def kernel() -> Kernel | None:
@@ -179,4 +192,80 @@ def _compiled() -> Kernel | None:
         np.zeros((0, 0)),
         np.zeros(0, np.int8),
     )
+    return run
+
+
+def _compose_own(
+    kinds: I64,
+    which: I64,
+    inverted: I64,
+    d0: F64,
+    d1: F64,
+    d2: F64,
+    d3: F64,
+    at: I64,
+    consts: F64,
+    out: F64,
+) -> None:
+    """``ingest.tf``'s chain composition, sample by sample, for a chain whose dynamic
+    links are all read at their own samples: item ``k`` of the plan is the constant
+    ``consts[which[k]]`` (``kinds[k] == 0``) or dynamic link ``which[k]`` (``d0``…``d3``,
+    its samples from ``at[which[k]]`` on), inverted where ``inverted[k]``. The same
+    functions as the numpy path (``ingest.tf._mul`` / ``_inv``, compiled as they are),
+    so the same operations in the same order. ``out`` may be one link's own samples:
+    each sample is read before its pose is written."""
+    n = out.shape[1]
+    for i in range(n):
+        acc = (0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0)
+        first = True
+        for k in range(kinds.size):
+            w = which[k]
+            if kinds[k] == 0:
+                c = consts[w]
+                p = (c[0], c[1], c[2], c[3], c[4], c[5], c[6])
+            else:
+                d = d0 if w == 0 else d1 if w == 1 else d2 if w == 2 else d3
+                j = at[w] + i
+                p = (d[0, j], d[1, j], d[2, j], d[3, j], d[4, j], d[5, j], d[6, j])
+                if inverted[k]:
+                    p = _inv(p)
+            acc = p if first else _mul(acc, p)
+            first = False
+        for r in range(7):
+            out[r, i] = acc[r]
+
+
+# the numpy path's own algebra, called on scalars here (numba: registered as jitable)
+_inv: Any = tf._inv
+_mul: Any = tf._mul
+
+
+def compose_kernel_soon() -> ComposeKernel | None:
+    """:func:`_compose_own` once it has loaded in the background (:func:`_loaded`)."""
+    return _loaded()[1]
+
+
+def compose_kernel() -> ComposeKernel | None:
+    """:func:`_compose_own` compiled and loaded (cached on disk), or None without numba."""
+    with _compiling:
+        return _compose_compiled()
+
+
+@functools.cache
+def _compose_compiled() -> ComposeKernel | None:
+    try:
+        import numba
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return None
+    from numba.extending import register_jitable
+
+    for callee in (tf._rotate, tf._mul, tf._inv):  # the numpy path's own algebra
+        register_jitable(error_model="numpy")(callee)
+    run = cast(
+        ComposeKernel,
+        numba.njit(nogil=True, cache=True, boundscheck=False, error_model="numpy")(_compose_own),
+    )
+    i64 = np.zeros(1, np.int64)
+    for d in (np.zeros((7, 1)), np.zeros((7, 2))[:, :1]):  # own arrays, a store's rows
+        run(i64, i64, i64, d, d, d, d, i64, np.zeros((1, 7)), np.zeros((7, 0)))
     return run

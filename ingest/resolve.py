@@ -310,7 +310,8 @@ class Resolver:
         if not t.size:
             return empty
         try:
-            got = tree.lookup_columns(world, tcp, t, last_use=True)  # the tree's last use
+            big = t.size >= _COMPILED_FROM  # worth numba's load
+            got = tree.lookup_columns(world, tcp, t, last_use=True, compiled=big)  # last use
         except TfError as exc:
             self._problem(str(exc))
             return empty

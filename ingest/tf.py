@@ -352,17 +352,27 @@ class TfTree:
         return self._evaluate(self.chain(world, target), t.astype(np.int64, copy=False))
 
     def lookup_columns(
-        self, world: str, target: str, t_ns: npt.ArrayLike, *, last_use: bool = False
+        self,
+        world: str,
+        target: str,
+        t_ns: npt.ArrayLike,
+        *,
+        last_use: bool = False,
+        compiled: bool = False,
     ) -> PoseColumns:
         """:meth:`lookup` as seven contiguous component rows, without the (n, 3) and
         (n, 4) copies: what a columnar table is built from. With ``last_use`` (the
         tree is not used afterwards) the rows are written over the samples of a link
-        read at its own sample times, when there is one: no fresh (7, n) array."""
+        read at its own sample times, when there is one: no fresh (7, n) array. With
+        ``compiled``, a chain whose dynamic links are all read at their own samples is
+        composed sample by sample once ``ingest.cdr_tf_kernel`` has loaded its kernel
+        in the background (the same functions, the same rows bit for bit)."""
         t = np.asarray(t_ns)
         if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
             raise ValueError(f"t_ns must be 1-D integer nanoseconds, got {t.dtype} {t.shape}")
         chain = self.chain(world, target)
-        return self._compose(chain, t.astype(np.int64, copy=False), last_use=last_use)
+        t = t.astype(np.int64, copy=False)
+        return self._compose(chain, t, last_use=last_use, compiled=compiled)
 
     def sample_times(self, world: str, target: str) -> I64:
         """The log_times of the dynamic link nearest ``target`` (see the module notes)."""
@@ -457,7 +467,9 @@ class TfTree:
         valid, out = self._compose(chain, t)
         return Poses(valid, np.ascontiguousarray(out[:3].T), np.ascontiguousarray(out[3:].T))
 
-    def _compose(self, chain: Chain, t: I64, *, last_use: bool = False) -> PoseColumns:
+    def _compose(
+        self, chain: Chain, t: I64, *, last_use: bool = False, compiled: bool = False
+    ) -> PoseColumns:
         """Compose the chain at ``t``. A dynamic link whose own samples ``t`` are (the
         chain's sample times, or a link published in the same messages) is read as is;
         the others are interpolated. ``last_use``: see :meth:`lookup_columns` (a chunk
@@ -484,6 +496,8 @@ class TfTree:
         ]
         out = own[-1] if last_use and own else np.empty((7, n))
         valid = np.ones(n, np.bool_)
+        if compiled and n and _compose_compiled(plan, out):
+            return PoseColumns(valid, out)
         for s in range(0, n, _CHUNK):
             e = min(s + _CHUNK, n)
             tc, ok = t[s:e], valid[s:e]
@@ -508,6 +522,40 @@ class TfTree:
         if not valid.all():
             out[:, ~valid] = np.nan
         return PoseColumns(valid, out)
+
+
+def _compose_compiled(plan: list[_P | _Dyn], out: F64) -> bool:
+    """The plan composed into ``out`` by ``ingest.cdr_tf_kernel``'s compiled loop, when
+    every dynamic link is read at its own samples (one to four of them) and the kernel
+    has loaded; False when it was not."""
+    dyn = [p for p in plan if isinstance(p, _Dyn)]
+    if not 1 <= len(dyn) <= 4 or any(p.at is None for p in dyn):
+        return False
+    from ingest import cdr_tf_kernel
+
+    run = cdr_tf_kernel.compose_kernel_soon()
+    if run is None:
+        return False
+    kinds, which, inverted, at = [], [], [], []
+    arrays: list[F64] = []
+    consts: list[list[float]] = []
+    for p in plan:
+        if isinstance(p, _Dyn):
+            kinds.append(1)
+            which.append(len(arrays))
+            inverted.append(int(p.inverted))
+            arrays.append(p.data.v)
+            at.append(p.at)
+        else:  # a folded constant: 1-element arrays, as the chunked loop broadcasts them
+            kinds.append(0)
+            which.append(len(consts))
+            inverted.append(0)
+            consts.append([float(np.asarray(c).reshape(-1)[0]) for c in p])
+    arrays += [arrays[0]] * (4 - len(arrays))  # unused slots: any array of the same kind
+    d0, d1, d2, d3 = arrays
+    k, w, inv, a = (np.asarray(x, np.int64) for x in (kinds, which, inverted, at))
+    run(k, w, inv, d0, d1, d2, d3, a, np.asarray(consts, np.float64).reshape(-1, 7), out)
+    return True
 
 
 def _own_samples(times: I64, t: I64) -> int | None:

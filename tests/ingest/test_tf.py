@@ -603,3 +603,72 @@ def test_a_last_use_lookup_writes_over_its_own_link_and_gives_the_same_rows(
     for p, (lt, v) in zip(tail, tail_before, strict=True):
         np.testing.assert_array_equal(p.log_time, lt)
         np.testing.assert_array_equal(p.v, v)
+
+
+@pytest.mark.parametrize(
+    ("world", "target"),
+    [
+        ("world", "tool0"),
+        ("tool0", "world"),
+        ("cam", "tool0"),
+        ("tool0", "cam"),
+        ("base", "flange"),
+    ],
+)
+def test_the_compiled_composition_is_the_numpy_one_bit_for_bit(
+    world: str, target: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Dynamic links read at their own samples (published together), statics folded on
+    either side, chains walked up and down: the compiled loop gives the numpy rows bit
+    for bit, written over a link's samples too (last_use)."""
+    from ingest import cdr_tf_kernel
+
+    run = cdr_tf_kernel.compose_kernel()
+    assert run is not None
+    calls: list[int] = []
+
+    def spy(*args: object) -> None:
+        calls.append(1)
+        run(*args)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(cdr_tf_kernel, "compose_kernel_soon", lambda: spy)
+    rng = np.random.default_rng(4)
+    arm = moving(rng, 700, 0, 4_000_000)
+    t = arm[0]
+    base = (t, rng.uniform(-500, 500, (t.size, 3)), quats(rng, t.size))
+    static = [
+        rows(
+            "flange",
+            "tool0",
+            np.array([T0]),
+            rng.uniform(-50, 50, 3),
+            quats(rng, 1)[0],
+            topic="/tf_static",
+        ),
+        rows(
+            "world",
+            "cell",
+            np.array([T0]),
+            rng.uniform(-50, 50, 3),
+            quats(rng, 1)[0],
+            topic="/tf_static",
+        ),
+        rows(
+            "cell",
+            "cam",
+            np.array([T0]),
+            rng.uniform(-50, 50, 3),
+            quats(rng, 1)[0],
+            topic="/tf_static",
+        ),
+    ]
+    table = pa.concat_tables([rows("world", "base", *base), rows("base", "flange", *arm), *static])
+    plain, fast, used = (TfTree.from_table(table) for _ in range(3))
+    ts = plain.sample_times(world, target)
+    want = plain.lookup_columns(world, target, ts)
+    got = fast.lookup_columns(world, target, ts, compiled=True)
+    assert calls == [1]
+    assert want.valid.all() and got.valid.all()
+    np.testing.assert_array_equal(got.v, want.v)
+    over = used.lookup_columns(world, target, ts, compiled=True, last_use=True)
+    np.testing.assert_array_equal(over.v, want.v)
