@@ -17,6 +17,7 @@ import argparse
 import os
 import platform
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,7 +29,15 @@ from bench._machine import best_of, machine
 from bench.accuracy import record_part
 from correct import path_deviation
 from correct.geometry import matrix_from_angles
-from correct.solvers import lsq5, lsq6, lsq6_robust, lsq_constrained, two_point
+from correct.solvers import (
+    lsq5,
+    lsq6,
+    lsq6_robust,
+    lsq_constrained,
+    surface,
+    surface_compiled,
+    two_point,
+)
 from correct.solvers.surface import lsq_surface, robust_surface
 from posetrail.sim.touch import pattern_features, touch_contacts, touch_offsets
 
@@ -130,6 +139,24 @@ def main() -> int:
     mixed = _touch(rng, n // 10, "3-2-1", points=3)
     t321_tenth = tuple(x[: n // 10] for x in t321)
 
+    # The compiled surface kernels are loaded here, as in any process that has numba
+    # loaded (or makes a call of KERNEL_COLD_AFTER parts): their load is timed apart.
+    t_load = time.perf_counter()
+    surface_compiled._kernels()
+    load_s = time.perf_counter() - t_load
+    print(f"numba and the surface kernels loaded in {load_s:.2f} s", flush=True)
+
+    def planes(fn: Callable[[], object]) -> Callable[[], object]:
+        def run() -> object:
+            saved = surface.KERNEL_AFTER
+            surface.KERNEL_AFTER = 10**12
+            try:
+                return fn()
+            finally:
+                surface.KERNEL_AFTER = saved
+
+        return run
+
     cases: list[tuple[str, str, int, Callable[[], object]]] = [
         ("two_point", "2", n, lambda: two_point(*two)),
         ("lsq5", "2", n, lambda: lsq5(*two)),
@@ -140,6 +167,7 @@ def main() -> int:
         ("lsq6 + lock pz", "5", n // 10, lambda: lsq_constrained(*tenth, lock=("pz",))),
         ("lsq6_robust (1 outlier)", "6", n // 10, lambda: lsq6_robust(*six)),
         ("surface 3-2-1", "6 s", n, lambda: lsq_surface(*t321)),
+        ("surface 3-2-1, plane code", "6 s", n, planes(lambda: lsq_surface(*t321))),
         ("surface 2+1+1", "4 s", n, lambda: lsq_surface(*t211)),
         ("surface 1d", "1 s", n, lambda: lsq_surface(*t1d)),
         ("surface mixed 3 points + 3-2-1", "3 p + 6 s", n // 10, lambda: lsq_surface(*mixed)),
@@ -285,9 +313,15 @@ statuses, reasons, dofs and verdicts; offsets ≤ 4.3e-14 mm / 3.9e-16 rad, resi
 5, 100k parts, load 3.0: 3-2-1 266,506 → 618,749 parts/s (lsq6 795,168). Where the
 kernels' call goes: first step 19 %, the two step kernels 33 %, the final one 28 %,
 residuals 6 % of the fit; the gather of each chunk into the whole result about 20 %
-of the call. Smaller calls, mixed parts and held parameters run the plane code.
+of the call. Smaller calls, mixed parts and held parameters run the plane code, and so
+does a call under `KERNEL_COLD_AFTER` (200,000) parts in a process without numba
+loaded: there numba's load ({load_s:.2f} s in this run, before the rows above; the row
+"plane code" is the rate without it) is not repaid (a fresh process's 50,000 3-2-1
+parts: 0.68–0.70 s compiled, 0.24–0.29 s on the planes; 200,000: 0.89–0.97 s
+against 0.84–1.05 s).
 Tried and not kept: chunks of 2,048–8,192 (within the ±10 % noise); a chord
-step with the previous Jacobian's moments (cheaper, but biased by the residuals: mixed offsets moved 1e-9 mm)."""
+step with the previous Jacobian's moments (cheaper, but biased by the residuals:
+mixed offsets moved 1e-9 mm)."""
     print(body)
     if not args.no_write:
         record_part("speed", body)

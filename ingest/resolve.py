@@ -24,6 +24,7 @@ Arrow or numpy operation; Python loops run per fixture and per distinct reason o
 
 from __future__ import annotations
 
+import sys
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -55,9 +56,22 @@ Bool = npt.NDArray[np.bool_]
 
 NOMINAL_NOTE_MM: Final = 1e-6
 _MAX_EXPECTED: Final = 1 << 25  # samples a store reserves at most on the summary's word
-# TF messages on a channel from which its decoding is compiled (ingest.cdr_tf_kernel):
-# numba's ~0.5 s load, once a process, against ~0.1-0.2 us saved a message
-_COMPILED_FROM: Final = 1_000_000
+# TF messages on a channel from which its decoding (and TCP samples from which their
+# composition) is compiled (ingest.cdr_tf_kernel). numba's load, once a process, is
+# ~0.55 s (its import and the first compiled call's set-up, mostly holding the GIL: a
+# load in the background slows the read about as much), against 110-200 ns saved a
+# message: a fresh process reading the 8-hour cell log (2.2M /tf messages, 4.5M links)
+# took 4.94-5.49 s with it and 4.65-5.30 s without (4 each, interleaved). From
+# _COMPILED_FROM, or from _COMPILED_LOADED_FROM once numba is in this process anyway
+# (a JSON or solver kernel paid its load).
+_COMPILED_FROM: Final = 5_000_000
+_COMPILED_LOADED_FROM: Final = 1_000_000
+
+
+def _worth_compiling(n: int) -> bool:
+    return n >= _COMPILED_FROM or (n >= _COMPILED_LOADED_FROM and "numba" in sys.modules)
+
+
 _SEP: Final = "\x00"
 _XYZ: Final = ("x", "y", "z")
 
@@ -230,7 +244,7 @@ class Resolver:
 
         known = self._layouts.setdefault(topic, Layouts())
         # compiled (once loaded) for a channel large enough to pay numba's load
-        compiled = None if expected >= _COMPILED_FROM else False
+        compiled = None if _worth_compiling(expected) else False
         _, lost, rest = decode_tf_links(pieces, sink_for, known, compiled=compiled)
         return lost, rest
 
@@ -310,7 +324,7 @@ class Resolver:
         if not t.size:
             return empty
         try:
-            big = t.size >= _COMPILED_FROM  # worth numba's load
+            big = _worth_compiling(t.size)
             got = tree.lookup_columns(world, tcp, t, last_use=True, compiled=big)  # last use
         except TfError as exc:
             self._problem(str(exc))

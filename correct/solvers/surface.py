@@ -32,9 +32,10 @@ offsets (a few 1e-13 mm) and within 1e-6 relative in the sigmas and condition nu
 (taken from the normal matrix one small step before the solution).
 
 **Compiled** (:mod:`~correct.solvers.surface_jit`, numba): in a call of
-``KERNEL_AFTER`` parts or more, a chunk of surface points only (six or more a part, every
-parameter free) takes :func:`_free_fit`'s steps and decisions in per-part kernels,
-part-major, from the inputs as given to the residuals
+``KERNEL_AFTER`` parts or more once numba is loaded in the process
+(``KERNEL_COLD_AFTER`` in a fresh one, where its load must be repaid), a chunk of surface
+points only (six or more a part, every parameter free) takes :func:`_free_fit`'s steps
+and decisions in per-part kernels, part-major, from the inputs as given to the residuals
 (:func:`~correct.solvers.surface_compiled._free_fit_compiled`; the same numbers to
 rounding, and the same parts left to the general path).
 
@@ -63,6 +64,7 @@ reports it.
 from __future__ import annotations
 
 import dataclasses
+import sys
 from collections.abc import Iterable
 from typing import Any
 
@@ -138,10 +140,17 @@ _ITERATIONS = 30
 _CHUNK = 4096
 # Parts in one call from which chunks of surface points only (3-2-1, ...) are fitted by
 # the compiled kernels (:mod:`~correct.solvers.surface_jit`; the same numbers to
-# rounding): numba's import and the kernels cached on disk cost ~0.5 s once per process
-# (their first compilation on a machine ~10 s), ~2 µs a part is saved after that; a
-# smaller call keeps the plane code.
+# rounding): ~3 µs a part saved against numba's import and the kernels' set-up, ~0.55 s
+# once a process (their first compilation on a machine ~10 s). So: from KERNEL_AFTER
+# parts once numba is in this process, from KERNEL_COLD_AFTER in a fresh one (a fresh
+# process's call of 50,000 3-2-1 parts took 0.68-0.70 s compiled, 0.24-0.29 s on the
+# planes; of 200,000, 0.89-0.97 s against 0.84-1.05 s).
 KERNEL_AFTER = 50_000
+KERNEL_COLD_AFTER = 200_000
+
+
+def _use_kernels(n: int) -> bool:
+    return n >= KERNEL_AFTER and (n >= KERNEL_COLD_AFTER or "numba" in sys.modules)
 
 
 def surface_mask(normal: npt.ArrayLike | None, shape: tuple[int, ...]) -> tuple[F64, Bool]:
@@ -237,7 +246,7 @@ def lsq_surface(
         # A row of all False leaves that part to identification.
         fixed = np.where(fixed.any(axis=1, keepdims=True), fixed, np.asarray(free)[None, :])
         constrained = np.asarray(np.asarray(dofs).any(axis=1), dtype=bool)
-    compiled = n >= KERNEL_AFTER
+    compiled = _use_kernels(n)
     return _in_chunks(
         n,
         lambda sl: _lsq_surface(

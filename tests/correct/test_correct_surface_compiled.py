@@ -45,6 +45,7 @@ def _fit(monkeypatch: pytest.MonkeyPatch, path: str, *args: np.ndarray, **kw: ob
     ``planes`` (the numpy fast path) or ``general`` (every part by the general path)."""
     with monkeypatch.context() as m:
         m.setattr(surface, "KERNEL_AFTER", 0 if path == "compiled" else 10**12)
+        m.setattr(surface, "KERNEL_COLD_AFTER", 0 if path == "compiled" else 10**12)
         if path == "general":
             m.setattr(surface, "_FREE_EVALS", 10**9)  # the fast paths never apply
         if path == "compiled":
@@ -155,6 +156,22 @@ def test_small_calls_do_not_load_the_kernels(monkeypatch: pytest.MonkeyPatch) ->
     monkeypatch.setattr(surface, "_kernels", no_kernels)
     args = _touch(surface.KERNEL_AFTER // 100, seed=1)
     assert not lsq_surface(*args).degenerate.any()
+
+
+def test_a_fresh_process_loads_numba_only_for_calls_that_repay_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """numba's load (~0.55 s a process) is repaid from KERNEL_COLD_AFTER parts a call;
+    once numba is in the process, from KERNEL_AFTER."""
+    import sys
+
+    monkeypatch.delitem(sys.modules, "numba", raising=False)
+    assert not surface._use_kernels(surface.KERNEL_COLD_AFTER - 1)
+    assert surface._use_kernels(surface.KERNEL_COLD_AFTER)
+    monkeypatch.setitem(sys.modules, "numba", object())
+    assert not surface._use_kernels(surface.KERNEL_AFTER - 1)
+    assert surface._use_kernels(surface.KERNEL_AFTER)
+    assert surface.KERNEL_AFTER < surface.KERNEL_COLD_AFTER
 
 
 def test_the_kernels_constants_are_the_plane_codes() -> None:

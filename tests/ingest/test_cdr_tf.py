@@ -389,3 +389,20 @@ def test_compiled_and_column_wise_sinks_agree_on_hostile_messages(tmp_path: Path
     for k in got:
         np.testing.assert_array_equal(got[k].log_time, want[k].log_time)
         np.testing.assert_array_equal(got[k].v, want[k].v)
+
+
+def test_numba_is_loaded_for_tf_only_where_it_pays(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fresh process loading numba costs more than it saves below _COMPILED_FROM /tf
+    messages (measured on the 8-hour cell log); once numba is in the process anyway, a
+    channel of _COMPILED_LOADED_FROM messages is worth the compiled pass."""
+    import sys
+
+    from ingest import resolve
+
+    monkeypatch.delitem(sys.modules, "numba", raising=False)
+    assert not resolve._worth_compiling(resolve._COMPILED_FROM - 1)
+    assert resolve._worth_compiling(resolve._COMPILED_FROM)
+    monkeypatch.setitem(sys.modules, "numba", object())
+    assert not resolve._worth_compiling(resolve._COMPILED_LOADED_FROM - 1)
+    assert resolve._worth_compiling(resolve._COMPILED_LOADED_FROM)
+    assert resolve._COMPILED_LOADED_FROM < resolve._COMPILED_FROM
