@@ -29,15 +29,7 @@ from bench._machine import best_of, machine
 from bench.accuracy import record_part
 from correct import path_deviation
 from correct.geometry import matrix_from_angles
-from correct.solvers import (
-    lsq5,
-    lsq6,
-    lsq6_robust,
-    lsq_constrained,
-    surface,
-    surface_compiled,
-    two_point,
-)
+from correct.solvers import lsq5, lsq6, lsq6_robust, lsq_constrained, surface, two_point
 from correct.solvers.surface import lsq_surface, robust_surface
 from posetrail.sim.touch import pattern_features, touch_contacts, touch_offsets
 
@@ -139,11 +131,16 @@ def main() -> int:
     mixed = _touch(rng, n // 10, "3-2-1", points=3)
     t321_tenth = tuple(x[: n // 10] for x in t321)
 
-    # The compiled surface kernels are loaded here, as in any process that has numba
-    # loaded (or makes a call of KERNEL_COLD_AFTER parts): their load is timed apart.
+    # The compiled surface kernels are loaded first, as in any process that has numba
+    # loaded (or makes a call of KERNEL_COLD_AFTER parts): their load is timed apart, on
+    # a first call of 64 parts.
+    small = tuple(x[:64] for x in _touch(np.random.default_rng(0), 64, "3-2-1"))
+    saved = surface.KERNEL_AFTER, surface.KERNEL_COLD_AFTER
+    surface.KERNEL_AFTER = surface.KERNEL_COLD_AFTER = 0
     t_load = time.perf_counter()
-    surface_compiled._kernels()
+    lsq_surface(*small)  # numba's import, its set-up and the cached kernels: once
     load_s = time.perf_counter() - t_load
+    surface.KERNEL_AFTER, surface.KERNEL_COLD_AFTER = saved
     print(f"numba and the surface kernels loaded in {load_s:.2f} s", flush=True)
 
     def planes(fn: Callable[[], object]) -> Callable[[], object]:
@@ -315,10 +312,10 @@ kernels' call goes: first step 19 %, the two step kernels 33 %, the final one 28
 residuals 6 % of the fit; the gather of each chunk into the whole result about 20 %
 of the call. Smaller calls, mixed parts and held parameters run the plane code, and so
 does a call under `KERNEL_COLD_AFTER` (200,000) parts in a process without numba
-loaded: there numba's load ({load_s:.2f} s in this run, before the rows above; the row
-"plane code" is the rate without it) is not repaid (a fresh process's 50,000 3-2-1
-parts: 0.68–0.70 s compiled, 0.24–0.29 s on the planes; 200,000: 0.89–0.97 s
-against 0.84–1.05 s).
+loaded: there numba's load ({load_s:.2f} s in this run, a first call of 64 parts
+before the rows above; the row "plane code" is the rate without the kernels) is not
+repaid (a fresh process's 50,000 3-2-1 parts: 0.68–0.70 s compiled, 0.24–0.29 s on
+the planes; 200,000: 0.89–0.97 s against 0.84–1.05 s).
 Tried and not kept: chunks of 2,048–8,192 (within the ±10 % noise); a chord
 step with the previous Jacobian's moments (cheaper, but biased by the residuals:
 mixed offsets moved 1e-9 mm)."""
