@@ -55,11 +55,12 @@ def _children() -> list[int]:
 
 def test_a_dead_child_is_said_and_leaves_no_spool(log: Path) -> None:
     before = set(Path("/dev/shm").glob("posetrail-segments-*"))
+    others = set(_children())  # other tests' servers and workers: left alone
     reader = ChildReader(log, segment_rows=SEGMENT_ROWS, ahead=1)
     segments = reader.segments()
     next(segments)
-    for pid in _children():
-        os.kill(pid, signal.SIGKILL)
+    (child,) = set(_children()) - others
+    os.kill(child, signal.SIGKILL)
     with pytest.raises(IngestError, match=r"shift.mcap: the reading process stopped \(exit -9\)"):
         list(segments)
     assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
@@ -69,19 +70,21 @@ def test_the_child_reads_while_the_log_is_hashed_and_close_stops_it(log: Path) -
     """The child starts before the digest is computed here (it reads meanwhile); a
     reader closed unread (the run failed before reading) leaves no child and no spool."""
     before = set(Path("/dev/shm").glob("posetrail-segments-*"))
+    others = set(_children())  # other tests' servers and workers
     reader = ChildReader(log, segment_rows=SEGMENT_ROWS)
     assert reader.sha256 == LogReader(log).sha256
-    assert len(_children()) == 1  # running as soon as the reader exists
+    assert len(set(_children()) - others) == 1  # running as soon as the reader exists
     reader.close()
     reader.close()  # idempotent
-    assert _children() == []
+    assert set(_children()) - others == set()
     assert set(Path("/dev/shm").glob("posetrail-segments-*")) <= before
     with pytest.raises(RuntimeError, match="after close"):
         next(reader.segments())
     given = ChildReader(log, segment_rows=SEGMENT_ROWS, sha256="ab" * 32)  # not hashed again
     list(given.segments())
     assert given.sha256 == "ab" * 32 and given.report is not None
-    assert given.report.source_sha256 == "ab" * 32 and _children() == []
+    assert given.report.source_sha256 == "ab" * 32
+    assert set(_children()) - others == set()
 
 
 def test_spool_leaves_a_small_shm_alone(log: Path, monkeypatch: pytest.MonkeyPatch) -> None:
