@@ -351,13 +351,16 @@ class LinkSink(Protocol):
 
 def _slot(f64: F64, b: int, v: F64) -> tuple[Bool, Bool]:
     """One transform slot's values into ``v`` (7, m): metres to mm, the quaternion
-    normalised; which messages fail (non-finite or non-unit), and which are finite."""
-    for k in range(3):
-        np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
-    qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
-    norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
-    for k, col in enumerate((qw, qx, qy, qz)):
-        np.divide(col, norm, out=v[3 + k])
+    normalised; which messages fail (non-finite or non-unit), and which are finite.
+    Hostile values (1e308 m, a zero quaternion) become inf / NaN quietly: they are lost
+    with their reason, not warned about."""
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        for k in range(3):
+            np.multiply(f64[:, b + k], wk.MM_PER_M, out=v[k])
+        qx, qy, qz, qw = f64[:, b + 3], f64[:, b + 4], f64[:, b + 5], f64[:, b + 6]
+        norm = np.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
+        for k, col in enumerate((qw, qx, qy, qz)):
+            np.divide(col, norm, out=v[3 + k])
     finite = np.isfinite(v[0]) & np.isfinite(v[1]) & np.isfinite(v[2])
     fail = ~(finite & (np.abs(norm - 1.0) <= _UNIT_TOL))
     return fail, finite

@@ -145,7 +145,8 @@ def tcp_rows(
     bit). Returns the table, the kept-message mask and the reasons for the rest."""
     lost: Counter[str] = Counter()
     vt = v.T
-    pos = vt[:3] * wk.MM_PER_M
+    with np.errstate(over="ignore"):  # 1e308 m: lost below as non-finite, not warned about
+        pos = vt[:3] * wk.MM_PER_M
     x, y, z, w = vt[3], vt[4], vt[5], vt[6]
     norm = np.sqrt(w * w + x * x + y * y + z * z)
     finite = np.isfinite(pos).all(axis=0)
