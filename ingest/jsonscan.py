@@ -95,21 +95,39 @@ def _read(piece: Piece, which: I64, ok: Mask, out: list[tuple[I64, pa.Table]]) -
 _recent: list[jt.Template] = []  # the templates of the last pieces, latest first
 
 
-# JSON poses this process scans with numpy before it loads the compiled kernel: numba's
-# import and the cached kernel cost ~0.5-1 s once, ~0.6 µs a message saved after that,
-# so a small log never pays it and a large one (or a process that has numba) does.
+# numba's import and the cached kernel cost ~0.55 s once a process (most of it holding
+# the GIL), ~0.8 µs a message saved after that. A log whose summary announces its JSON
+# poses on a topic decides at once: the kernel from KERNEL_FROM_HINT poses, the numpy
+# scan below. Without the count, a process scans its first KERNEL_AFTER poses with
+# numpy, then loads the kernel. A process that has numba already uses it.
+KERNEL_FROM_HINT = 700_000
 KERNEL_AFTER = 200_000
 _scanned = 0
+_hints: dict[str, int] = {}
 
 
-def _scanner(n: int = 0) -> _Scan:
-    """The compiled kernel's scan, or the numpy one (for the first ``KERNEL_AFTER``
-    messages of a process without numba loaded, and without numba at all); ``n``: the
-    messages about to be scanned."""
+def hint(topic: str, announced: int | None) -> None:
+    """The JSON pose messages the file being read announces on ``topic`` (its summary's
+    count; None or 0: unknown), given by the reader when the channel's first pieces
+    come; it holds until the next file's."""
+    if announced:
+        _hints[topic] = announced
+    else:
+        _hints.pop(topic, None)
+
+
+def _scanner(n: int = 0, topic: str | None = None) -> _Scan:
+    """The compiled kernel's scan, or the numpy one (see ``KERNEL_FROM_HINT``, and
+    without numba at all); ``n``: the messages about to be scanned."""
     global _scanned  # noqa: PLW0603 - the process's count, only ever raised
-    if "numba" not in sys.modules and _scanned < KERNEL_AFTER:
-        _scanned += n
-        return jt.scan
+    if "numba" not in sys.modules:
+        announced = _hints.get(topic) if topic is not None else None
+        if announced is not None:
+            if announced < KERNEL_FROM_HINT:
+                return jt.scan
+        elif _scanned < KERNEL_AFTER:
+            _scanned += n
+            return jt.scan
     return jsonspans.scan if jsonspans.kernel() is not None else jt.scan
 
 
@@ -143,7 +161,7 @@ def _json_tcp(piece: Piece, topic: str) -> Part:
     key orders, white space, extra keys) by Arrow's JSON reader."""
     buf, starts, lengths, log_times = piece
     n = starts.size
-    scan = _scanner(n)
+    scan = _scanner(n, topic)
     tpl = _template_of(piece, scan)
     if tpl is None:
         ok, stamp, frames, v = _arrow_tcp(piece)

@@ -28,6 +28,7 @@ import pyarrow.compute as pc
 from mcap.records import Channel, Schema
 
 from . import fastscan as fs
+from . import jsonscan
 from . import wellknown as wk
 from .arrowbuild import empty_table, int64_values, numbers, table_from_rows
 from .decode import decode_channel, supported
@@ -562,6 +563,8 @@ class LogReader:
             if acc is None:
                 channel = raw.channels[cid].channel
                 acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
+                if acc.role is Role.TCP_POSE and channel.message_encoding == "json":
+                    jsonscan.hint(channel.topic, raw.expected.get(cid))  # numba or not
                 if resolver is not None and acc.role is Role.TRANSFORM and acc.decoder is None:
                     acc.tf_sink = resolver.tf_sink
                     # room for the channel's samples at once: the summary's count, else

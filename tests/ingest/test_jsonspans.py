@@ -332,8 +332,17 @@ def test_log_columnar_equals_per_message(
 
     if kernel == "numpy scan":
         monkeypatch.setattr(jsonspans, "kernel", lambda: None)
-    else:  # the kernel from the first message (not only past KERNEL_AFTER)
+    else:  # the kernel from the first message (not only past KERNEL_AFTER or the hint's)
         monkeypatch.setattr(jsonscan, "_scanned", jsonscan.KERNEL_AFTER)
+        monkeypatch.setattr(jsonscan, "KERNEL_FROM_HINT", 0)
+        scanners: list[object] = []
+        real = jsonscan._scanner
+
+        def spy(n: int = 0, topic: str | None = None) -> object:
+            scanners.append(got := real(n, topic))
+            return got
+
+        monkeypatch.setattr(jsonscan, "_scanner", spy)
     rng = random.Random(11)
     payloads = [_text(x=repr(rng.gauss(0, 1)), nsec=str(i)) for i in range(300)]
     payloads += [_text(x=x) for x in NUMBERS_OK + NUMBERS_BAD]
@@ -344,6 +353,8 @@ def test_log_columnar_equals_per_message(
     _json_log(path, payloads)
     slow = _compare(path)
     assert 0 < next(iter(slow.values())) < len(payloads) // 2
+    if kernel == "compiled":
+        assert scanners and all(s is jsonspans.scan for s in scanners)
 
 
 def test_arrow_reader_path_edges() -> None:
@@ -367,3 +378,33 @@ def test_kernel_loaded_only_past_a_count(monkeypatch: pytest.MonkeyPatch) -> Non
     assert jsonscan._scanner(jsonscan.KERNEL_AFTER - 1) is jt.scan
     assert jsonscan._scanner(10) is jt.scan
     assert jsonscan._scanner(10) is jsonspans.scan
+
+
+def test_a_logs_announced_count_decides_the_kernel_at_once(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the summary's count of a JSON pose topic the reader's hint decides before
+    the first piece: numba's load (~0.55 s) for KERNEL_FROM_HINT poses or more, the
+    numpy scan below, whatever the process scanned before; without a count, the
+    per-process rule. A process that has numba uses the kernel."""
+    from ingest.reader import read_log
+    from tests.ingest.test_fastpaths import TOPIC, _json_log
+
+    monkeypatch.setattr(jsonscan, "_scanned", jsonscan.KERNEL_AFTER)  # past the count
+    monkeypatch.setattr(jsonscan, "_hints", {})
+    monkeypatch.delitem(sys.modules, "numba", raising=False)
+    jsonscan.hint("/tcp", jsonscan.KERNEL_FROM_HINT - 1)
+    assert jsonscan._scanner(10, "/tcp") is jt.scan
+    assert jsonscan._scanner(10, "/other") is jsonspans.scan  # no count: the process's rule
+    jsonscan.hint("/tcp", jsonscan.KERNEL_FROM_HINT)
+    assert jsonscan._scanner(10, "/tcp") is jsonspans.scan
+    jsonscan.hint("/tcp", None)
+    assert "/tcp" not in jsonscan._hints
+    monkeypatch.setitem(sys.modules, "numba", object())
+    jsonscan.hint("/tcp", 5)
+    assert jsonscan._scanner(10, "/tcp") is jsonspans.scan
+    # the reader gives the hint from the log's summary
+    path = tmp_path / "tcp.json.mcap"
+    _json_log(path, [_text(nsec=str(i)) for i in range(7)])
+    read_log(path)
+    assert TOPIC != "/tcp" and jsonscan._hints[TOPIC] == 7
