@@ -192,14 +192,17 @@ class Layouts:
         return got
 
 
-def _layouts(piece: Piece, known: Layouts | None = None) -> tuple[list[_Found], I64]:
-    """The layouts of a piece's messages, and the messages no layout describes (for the
-    per-message decoder)."""
+def _walk_layouts(
+    piece: Piece, known: Layouts | None, fit: Callable[[_Layout, _Words, I64], I64]
+) -> I64:
+    """The layouts of a piece's messages, one at a time: ``fit(layout, words, same)`` for
+    the messages not yet taken whose size is the layout's (``same``, indexes into the
+    piece) returns those it took. Returns the messages no layout describes (for the
+    per-message decoder), in order."""
     buf, starts, lengths, _ = piece
     known = Layouts() if known is None else known
     todo = np.ones(starts.size, bool)
     odd: list[int] = []
-    found: list[_Found] = []
     left = np.arange(starts.size)
     for _ in range(MAX_LAYOUTS + MAX_ODD):
         if left.size == 0:
@@ -212,7 +215,20 @@ def _layouts(piece: Piece, known: Layouts | None = None) -> tuple[list[_Found], 
             left = left[1:]
             continue
         layout, words = got
-        same = left[lengths[left] == layout.size]
+        todo[fit(layout, words, left[lengths[left] == layout.size])] = False
+        left = left[todo[left]]
+    if not odd and left.size == 0:
+        return left
+    return np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
+
+
+def _layouts(piece: Piece, known: Layouts | None = None) -> tuple[list[_Found], I64]:
+    """The layouts of a piece's messages, and the messages no layout describes (for the
+    per-message decoder)."""
+    buf, starts = piece[0], piece[1]
+    found: list[_Found] = []
+
+    def fit(layout: _Layout, words: _Words, same: I64) -> I64:
         rows = _body_rows(buf, starts[same], layout, words)  # one gather per layout
         fits = _fits(rows, words)
         if fits.all():
@@ -220,12 +236,10 @@ def _layouts(piece: Piece, known: Layouts | None = None) -> tuple[list[_Found], 
         else:
             hit, rows = same[fits], rows[fits]
         found.append(_Found(layout, hit, rows))
-        todo[hit] = False
-        left = left[todo[left]]
-    if not odd and left.size == 0:
-        return found, left
-    rest = np.concatenate([np.asarray(odd, np.int64), left])
-    return found, np.sort(rest)
+        return hit
+
+    rest = _walk_layouts(piece, known, fit)
+    return found, rest
 
 
 class _Rows(NamedTuple):
@@ -398,26 +412,12 @@ def _sink_compiled(
     compiled pass a layout (``ingest.cdr_tf_kernel``): the same messages fit, are kept
     or lost, in the same order, with the same values. Returns the messages no layout
     describes."""
-    buf, starts, lengths, log_times = piece
-    known = Layouts() if known is None else known
+    buf, starts, _, log_times = piece
     shape = (max(buf.size - 7, 0),)  # the 8 bytes at every offset, unaligned views
     f8 = np.ndarray(shape=shape, dtype="<f8", buffer=buf, strides=(1,))
     w8 = np.ndarray(shape=shape, dtype="<u8", buffer=buf, strides=(1,))
-    todo = np.ones(starts.size, bool)
-    odd: list[int] = []
-    left = np.arange(starts.size)
-    for _ in range(MAX_LAYOUTS + MAX_ODD):
-        if left.size == 0:
-            break
-        i = int(left[0])
-        got = known.of(buf[starts[i] : starts[i] + lengths[i]].tobytes())
-        if got is None:
-            odd.append(i)
-            todo[i] = False
-            left = left[1:]
-            continue
-        layout = got[0]
-        same = left[lengths[left] == layout.size]
+
+    def fit(layout: _Layout, words: _Words, same: I64) -> I64:
         at = starts[same]
         if int(at.max()) + layout.size > buf.size:  # not within its buffer: a caller bug
             raise ValueError("TF message past the end of its buffer")
@@ -453,11 +453,10 @@ def _sink_compiled(
             lost["orientation is not a unit quaternion"] += int(
                 np.count_nonzero(status == ck.NOT_UNIT)
             )
-        todo[same[status != ck.NO_FIT]] = False
-        left = left[todo[left]]
-    if not odd and left.size == 0:
-        return left
-    return np.sort(np.concatenate([np.asarray(odd, np.int64), left]))
+        taken: I64 = same[status != ck.NO_FIT]  # lost ones too: they fitted
+        return taken
+
+    return _walk_layouts(piece, known, fit)
 
 
 def decode_tf_links(
