@@ -224,7 +224,25 @@ def _check_mapping(settings: Settings, logs: Sequence[str | Path], config: Path 
             raise UsageError(f"{config}: {path}: {exc}") from exc
 
 
+def _recording_child_ahead(args: argparse.Namespace) -> None:
+    """Start the recording worker now, before the stages are imported, where the run
+    will use one: one local log, a recording, two or more cores (``replay.spawn``)."""
+    if args.no_recording or args.engine != "local" or len(args.logs) != 1:
+        return
+    if not Path(args.logs[0]).is_file():  # a directory, glob or URI: maybe many logs
+        return
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    if (args.jobs or cores) > 1:
+        from replay.spawn import prestart
+
+        prestart()
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
+    _recording_child_ahead(args)
     from .engines import BatchOptions, run_batch
     from .summary import print_batch_summary
 

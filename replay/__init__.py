@@ -2,7 +2,9 @@
 
 ``replay.recording`` (and with it rerun, a third of a second to import) is loaded on
 first use of one of its names, so that ``replay.columns`` and ``replay.errors`` stay
-cheap for the commands that search a store before they write a recording.
+cheap for the commands that search a store before they write a recording;
+``replay.columns`` (and with it pyarrow) is loaded on first use of ``REQUIRED_COLUMNS``,
+so that ``replay.spawn`` can start the recording worker before pyarrow is imported.
 """
 
 from __future__ import annotations
@@ -10,10 +12,10 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from replay.columns import REQUIRED_COLUMNS
 from replay.errors import MissingColumnsError, ReplayError
 
 if TYPE_CHECKING:
+    from replay.columns import REQUIRED_COLUMNS
     from replay.recording import (
         DEFAULT_RESIDUAL_SCALE,
         RecordingSummary,
@@ -48,8 +50,9 @@ _FROM_RECORDING = frozenset(
 
 
 def __getattr__(name: str) -> Any:
-    if name in _FROM_RECORDING:
-        value = getattr(importlib.import_module("replay.recording"), name)
+    if name in _FROM_RECORDING or name == "REQUIRED_COLUMNS":
+        where = "replay.columns" if name == "REQUIRED_COLUMNS" else "replay.recording"
+        value = getattr(importlib.import_module(where), name)
         globals()[name] = value  # once loaded, a plain module attribute
         return value
     raise AttributeError(f"module 'replay' has no attribute {name!r}")

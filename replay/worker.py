@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import importlib.abc
 import json
-import os
 import struct
 import subprocess
 import sys
@@ -33,6 +32,7 @@ from typing import IO, Any
 import pyarrow as pa
 
 from replay.errors import ReplayError
+from replay.spawn import spawn
 
 TABLES = ("parts", "features", "programs", "path_samples")
 _LEN = struct.Struct("<Q")
@@ -84,15 +84,9 @@ class RecordingWorker:
         writes and throws away before the job comes. rerun loads much of itself on its
         first recording (0.5 s of a 1.0 s first recording of an 8-hour shift; the same
         recording took 0.5 s after the warm-up's 0.2 s), and that then happens while
-        this process is still reading."""
-        errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed by close())
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "replay.worker"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=errors,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
+        this process is still reading. The child is the one :func:`replay.spawn.prestart`
+        started with the run where there is one (it has been importing rerun since)."""
+        proc, errors = spawn()  # the spare started with the run, if there is one
         worker = cls(proc, errors)
         if warm_up is not None:
             worker._put({"warm_up": True}, {n: warm_up[n].empty_table() for n in TABLES})

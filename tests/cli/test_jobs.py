@@ -175,3 +175,34 @@ def test_ingest_refuses_no_cores(
     assert main(["ingest", str(log), "--out", str(tmp_path / "s"), "--jobs", "0"]) == 2
     assert "--jobs must be at least 1, got 0" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()
+
+
+def test_run_starts_its_recording_child_first(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``posetrail run`` of one log on two cores starts the recording child before the
+    log's task begins (before the stages are imported), and that child writes the
+    recording: one child in all; none without a recording or a second core."""
+    from replay import spawn
+
+    events: list[str] = []
+    real_start, real_process = spawn._start, tasks.process_log
+
+    def counted() -> spawn.Spawned:
+        events.append("child")
+        return real_start()
+
+    def process(*args: Any, **kwargs: Any) -> Any:
+        events.append("log")
+        return real_process(*args, **kwargs)
+
+    monkeypatch.setattr(spawn, "_start", counted)
+    monkeypatch.setattr(tasks, "process_log", process)
+    args = ["run", str(log), "--out", str(tmp_path / "s"), "--jobs", "2", "--no-progress"]
+    assert main(args) == 0
+    assert events == ["child", "log"]
+    assert len(list((tmp_path / "s" / "recordings").glob("*.rrd"))) == 1
+    assert main([*args, "--force", "--no-recording"]) == 0  # no recording: no child
+    one = ["run", str(log), "--out", str(tmp_path / "t"), "--jobs", "1", "--no-progress"]
+    assert main(one) == 0
+    assert events == ["child", "log", "log", "log"] and not spawn._spare

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from replay import ReplayError, write_recording
+from replay import ReplayError, spawn, write_recording
 from replay.worker import _LEN, RecordingWorker, _ipc
 from tests.replay.builders import Tables
 from tests.replay.test_recording import LINEAGE
@@ -79,3 +79,53 @@ def test_worker_without_a_whole_job_writes_nothing(tmp_path: Path, tables: Table
     )
     assert (cut.returncode, cut.stdout) == (0, b""), cut.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_spare_started_ahead_takes_the_job(
+    tmp_path: Path, tables: Tables, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``spawn.prestart`` (the run's first step) starts the child that the worker then
+    uses: one process in all, and the recording it writes is whole."""
+    started: list[subprocess.Popen[bytes]] = []
+    real = spawn._start
+
+    def counted() -> spawn.Spawned:
+        got = real()
+        started.append(got[0])
+        return got
+
+    monkeypatch.setattr(spawn, "_start", counted)
+    spawn.prestart()
+    spawn.prestart()  # one spare at most
+    assert len(started) == 1
+    worker = RecordingWorker.start()
+    try:
+        worker.send(tmp_path / "shift.rrd", **tables.kwargs(), lineage=LINEAGE)
+        answer = worker.wait()
+    finally:
+        worker.close()
+    assert len(started) == 1 and started[0].returncode == 0
+    assert answer["ok"] and answer["size_bytes"] == (tmp_path / "shift.rrd").stat().st_size
+
+
+def test_a_dead_spare_is_replaced_and_an_untaken_one_killed(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    started: list[subprocess.Popen[bytes]] = []
+    real = spawn._start
+
+    def counted() -> spawn.Spawned:
+        got = real()
+        started.append(got[0])
+        return got
+
+    monkeypatch.setattr(spawn, "_start", counted)
+    spawn.prestart()
+    started[0].kill()
+    started[0].wait()
+    proc, errors = spawn.spawn()  # the dead spare is closed, a new child started
+    assert proc is started[1] and proc.poll() is None
+    spawn._close((proc, errors))
+    spawn.prestart()
+    spawn.discard()  # the interpreter's exit: the spare nobody took is killed
+    assert started[2].returncode is not None and not spawn._spare
