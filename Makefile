@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	# byte-compiled once, as an installed package is (an editable install is not)
+	$(BIN)/python -m compileall -q posetrail ingest correct replay
 	touch $(STAMP)
 
 demo: $(STAMP)

@@ -153,6 +153,16 @@ def _chunks(rrd: Path) -> int:
     return int(m.group(1).replace(" ", "")) if m else -1
 
 
+def compile_tree(tree: Path) -> None:
+    """Byte-compile a source tree's packages, as an installed package is: a shell with
+    PYTHONDONTWRITEBYTECODE set would otherwise recompile every module in every timed
+    process (0.2 s of the 1,200-part run)."""
+    dirs = [str(tree / p) for p in ("posetrail", "ingest", "correct", "replay")]
+    subprocess.run(
+        [sys.executable, "-m", "compileall", "-q", *dirs], check=True, stdout=subprocess.DEVNULL
+    )
+
+
 @dataclass(frozen=True)
 class Build:
     """A posetrail to time: this checkout (``tree`` None: the installed command) or
@@ -243,6 +253,8 @@ def main() -> int:
     builds = [Build(f"--jobs {j}", j, args.tree) for j in args.jobs]
     if args.before is not None:
         builds = [Build(f"before, --jobs {args.jobs[0]}", args.jobs[0], args.before), *builds]
+    for tree in {b.tree or Path(__file__).resolve().parents[1] for b in builds}:
+        compile_tree(tree)
     rows, ab = [], []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
