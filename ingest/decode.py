@@ -363,6 +363,7 @@ def decode_channel(
     pieces: Sequence[Piece],
     *,
     columnar: bool = True,
+    merged: Piece | None = None,
 ) -> Decoded:
     """Decode all payloads of one channel into the role's canonical table.
 
@@ -370,6 +371,12 @@ def decode_channel(
     leaves (irregular ones) and every message of the other channels go through the
     per-message decoder, and ``Decoded.slow`` counts them. Rows come out in message order
     whichever path each message took.
+
+    ``merged``: the messages of ``pieces`` in one piece, in the same order (the reader's
+    batch of many chunks): the columnar decoder takes it in one call. Where it does not
+    take it whole (it raises, or gives up on it), the pieces go one by one as without it,
+    so rows, reasons and slow counts are those of ``pieces`` either way. Not for
+    TRANSFORMS, whose columnar reader works piece by piece.
     """
     if role is Role.TRANSFORM and message_encoding == wk.ENCODING_CDR and columnar:
         tf, tf_lost, rest = decode_tf_columnar(list(pieces), topic)
@@ -385,6 +392,10 @@ def decode_channel(
     if fast is None:
         whole = _decode_slow(role, message_encoding, schema_name, schema_data, topic, pieces)
         return Decoded(whole[0], whole[1], sum(p[1].size for p in pieces))
+    if merged is not None and role is not Role.TRANSFORM and merged[1].size:
+        got = _columnar_piece(fast, role, message_encoding, schema_name, schema_data, topic, merged)
+        if got is not None:
+            return Decoded(got[0], got[1], got[2])
     tables: list[pa.Table] = []
     lost: Counter[str] = Counter()
     n_slow = 0
@@ -392,11 +403,8 @@ def decode_channel(
         n = piece[1].size
         if n == 0:
             continue
-        try:
-            part: Part | None = fast(piece, topic)
-        except Exception:  # anything the columnar reader does not model: per message
-            part = None
-        if part is None:
+        got = _columnar_piece(fast, role, message_encoding, schema_name, schema_data, topic, piece)
+        if got is None:
             table, why, _ = _decode_slow(
                 role, message_encoding, schema_name, schema_data, topic, [piece]
             )
@@ -404,23 +412,44 @@ def decode_channel(
             lost.update(why)
             n_slow += n
             continue
-        lost.update(part.lost)
-        if not part.irregular.any():
-            tables.append(part.table)
-            continue
-        which = np.flatnonzero(part.irregular)
-        buf, starts, lengths, log_times = piece
-        sub = (buf, starts[which], lengths[which], log_times[which])
-        table, why, row_msg = _decode_slow(
-            role, message_encoding, schema_name, schema_data, topic, [sub]
-        )
-        lost.update(why)
-        n_slow += which.size
-        order = np.argsort(np.concatenate([part.row_msg, which[row_msg]]), kind="stable")
-        tables.append(pa.concat_tables([part.table, table]).take(pa.array(order)))
+        tables.append(got[0])
+        lost.update(got[1])
+        n_slow += got[2]
     if not tables:
         return Decoded(empty_table(SCHEMAS[role]), lost, n_slow)
     return Decoded(pa.concat_tables(tables) if len(tables) > 1 else tables[0], lost, n_slow)
+
+
+def _columnar_piece(
+    fast: _Fast,
+    role: Role,
+    message_encoding: str,
+    schema_name: str,
+    schema_data: bytes,
+    topic: str,
+    piece: Piece,
+) -> tuple[pa.Table, Counter[str], int] | None:
+    """One piece through the columnar decoder, its irregular messages through the per-
+    message one: (rows in message order, reasons, messages decoded one by one); None when
+    the columnar decoder does not take the piece."""
+    try:
+        part: Part | None = fast(piece, topic)
+    except Exception:  # anything the columnar reader does not model: per message
+        part = None
+    if part is None:
+        return None
+    if not part.irregular.any():
+        return part.table, part.lost, 0
+    lost = Counter(part.lost)
+    which = np.flatnonzero(part.irregular)
+    buf, starts, lengths, log_times = piece
+    sub = (buf, starts[which], lengths[which], log_times[which])
+    table, why, row_msg = _decode_slow(
+        role, message_encoding, schema_name, schema_data, topic, [sub]
+    )
+    lost.update(why)
+    order = np.argsort(np.concatenate([part.row_msg, which[row_msg]]), kind="stable")
+    return pa.concat_tables([part.table, table]).take(pa.array(order)), lost, int(which.size)
 
 
 def _decode_slow(

@@ -8,14 +8,16 @@ killed mid-write) keeps everything before the cut and says where reading stopped
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import hashlib
 import mmap
 import os
+import re
 import struct
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -429,6 +431,40 @@ class _Account:
     # A mapped log's CDR TF channel: its messages go to the resolver's tree (Resolver.tf_sink)
     tf_sink: Callable[[list[Piece], str], tuple[Counter[str], list[Piece]]] | None = None
 
+    @property
+    def defers(self) -> bool:
+        """Whether this channel's messages may wait and be decoded many chunks at once:
+        a decoded channel other than TRANSFORMS (a TF channel feeds the tree it is read
+        into, or its columnar reader works chunk by chunk) whose rows can be bounded."""
+        return (
+            self.role is not None
+            and self.role is not Role.TRANSFORM
+            and self.schema is not None
+            and self.tf_sink is None
+            and supported(self.channel.message_encoding)
+            and (self.role is not Role.JOINT_STATE or self._joint_bytes() is not None)
+        )
+
+    def row_bound(self, messages: int, payload_bytes: int) -> int:
+        """The most rows of a high-rate role these messages can decode to (0 for the other
+        roles): one a TCP pose message, one a joint per so many payload bytes."""
+        if self.role is Role.TCP_POSE:
+            return messages
+        if self.role is Role.JOINT_STATE:
+            per = self._joint_bytes()
+            return payload_bytes // per if per else payload_bytes
+        return 0
+
+    def _joint_bytes(self) -> int | None:
+        """Payload bytes a JointState row takes at least: a name and a position. CDR: a
+        string (4+ bytes) and a float64 when the schema says so (the per-message decoder
+        follows the file's schema), else an element of 1+ byte each; JSON: an object with
+        both keys (24+); protobuf: a repeated message (2+, proto3 omits defaults)."""
+        encoding = self.channel.message_encoding
+        if encoding == wk.ENCODING_CDR and self.schema is not None:
+            return 12 if _standard_joint_fields(self.schema.data) else 2
+        return {wk.ENCODING_JSON: 12, wk.ENCODING_PROTOBUF: 2}.get(encoding)
+
     @classmethod
     def for_channel(
         cls, raw: RawLog, channel: Channel, mapping: LogMapping | None = None
@@ -489,6 +525,51 @@ class _Account:
         self.reasons.update(got.lost)
         return got.table
 
+    def feed_batch(self, groups: Sequence[list[Piece]]) -> pa.Table | None:
+        """Account for the messages of several chunks at once (``groups``: each chunk's
+        pieces, in file order), decoded in one call: the rows, counts and reasons of
+        ``feed`` of each group in turn. A reason's place in the report (among reasons of
+        the same count) is where it first came: a batch that brings two or more reasons
+        new to the channel, whose order the one call does not tell, is decoded chunk by
+        chunk instead (damaged logs only, and seldom twice on one channel)."""
+        assert self.defers
+        pieces = [p for g in groups for p in g if p[1].size]
+        if len(pieces) <= 1:
+            return _concat_some([self.feed(g) for g in groups])
+        merged = merge_pieces(pieces)
+        n = merged[1].size
+        if self.decoder is not None:
+            saved = _snapshot(self.decoder)
+            before = self.decoder.one_by_one
+            table, lost, ignored = self.decoder.decode([merged])
+            if len({*lost, *ignored} - self.reasons.keys()) > 1:
+                self.decoder = saved
+                return _concat_some([self.feed(g) for g in groups])
+            self.read += n
+            self.slow += self.decoder.one_by_one - before
+            self.lost += sum(lost.values())
+            self.ignored += sum(ignored.values())
+            self.reasons.update(lost)
+            self.reasons.update(ignored)
+            return table
+        assert self.role is not None and self.schema is not None
+        got = decode_channel(
+            self.role,
+            self.channel.message_encoding,
+            self.schema.name,
+            self.schema.data,
+            self.channel.topic,
+            pieces,
+            merged=merged,
+        )
+        if len(got.lost.keys() - self.reasons.keys()) > 1:
+            return _concat_some([self.feed(g) for g in groups])
+        self.read += n
+        self.lost += got.n_lost
+        self.slow += got.slow
+        self.reasons.update(got.lost)
+        return got.table
+
     def _feed_mapped(self, decoder: MappedDecoder, pieces: list[Piece]) -> pa.Table:
         before = decoder.one_by_one
         table, lost, ignored = decoder.decode(pieces)
@@ -501,6 +582,138 @@ class _Account:
 
 
 _HIGH_RATE = (Role.TCP_POSE, Role.JOINT_STATE)
+
+# ----------------------------------------------------------------- decoding in batches
+# A channel's messages wait, a chunk's pieces after another, and are decoded in one call
+# once it holds BATCH_MESSAGES messages or BATCH_BYTES bytes of buffers, when a segment
+# decision needs them, and at the end: the columnar decoders' cost is mostly per call
+# for the low-rate channels (a handful of part events a chunk), so these are decoded a
+# few times a segment instead of once a chunk.
+BATCH_MESSAGES = 65_536
+BATCH_BYTES = 4 << 20
+# A piece whose payloads take under 1/_SPARSE of its chunk's buffer is copied out as it
+# waits (the chunk is then free once the other channels are done with it) ...
+_SPARSE = 8
+# ... from buffers this large at least; smaller ones (a loose message's record) are
+# decoded as they are, never merged with others.
+_MIN_SHARED = 1 << 16
+_PAD = 256  # zero bytes after the payloads of a buffer merge_pieces makes
+
+
+def merge_pieces(pieces: Sequence[Piece]) -> Piece:
+    """The messages of ``pieces`` in one piece, in order, over one new buffer: each
+    piece's payloads as rows of its longest payload's width (each row holding the bytes
+    that follow its payload in the piece's buffer, as there), or the span from its first
+    payload to the end of its last where that is smaller; zeros after the last."""
+    plans: list[tuple[int, int, int]] = []  # (row width or 0 for the span, span start, size)
+    total = 0
+    for buf, starts, lengths, _ in pieces:
+        if starts.size == 0:
+            plans.append((0, 0, 0))
+            continue
+        width = int(lengths.max())
+        lo, hi = int(starts.min()), int((starts + lengths).max())
+        rows = starts.size * width
+        if width > 0 and rows < hi - lo and int(starts.max()) + width <= buf.size:
+            plans.append((width, lo, rows))
+            total += rows
+        else:
+            plans.append((0, lo, hi - lo))
+            total += hi - lo
+    out = np.empty(total + _PAD, dtype=np.uint8)
+    out[total:] = 0
+    at = 0
+    new_starts: list[I64] = []
+    for (buf, starts, _, _), (width, lo, size) in zip(pieces, plans, strict=True):
+        if width:
+            # every window of ``width`` bytes as one item: one memcpy a row (fastscan)
+            windows = np.ndarray(
+                shape=(buf.size - width + 1,),
+                dtype=np.dtype((np.void, width)),
+                buffer=buf,
+                strides=(1,),
+            )
+            out[at : at + size].view(windows.dtype)[:] = windows[starts]  # (np.take: 300x)
+            new_starts.append(at + np.arange(starts.size, dtype=np.int64) * width)
+        else:
+            out[at : at + size] = buf[lo : lo + size]
+            new_starts.append(starts - (lo - at))
+        at += size
+    return (
+        out,
+        np.concatenate(new_starts) if new_starts else np.empty(0, np.int64),
+        np.concatenate([p[2] for p in pieces]),
+        np.concatenate([p[3] for p in pieces]),
+    )
+
+
+def _significant(text: str) -> list[str]:
+    lines = (re.sub(r"#.*", "", line).strip() for line in text.splitlines())
+    return [" ".join(line.split()) for line in lines if line]
+
+
+@functools.lru_cache(maxsize=64)
+def _standard_joint_fields(schema_data: bytes) -> bool:
+    """Whether a JointState schema declares ``string[] name`` and ``float64[] position``
+    (its own section, before any ``====`` of the definitions it uses)."""
+    try:
+        text = schema_data.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    own = _significant(re.split(r"^=+\s*$", text, maxsplit=1, flags=re.M)[0])
+    return "string[] name" in own and "float64[] position" in own
+
+
+def _snapshot(obj: Any) -> Any:
+    """A copy of a decoder's state (a dataclass), its containers copied one level down."""
+    saved = copy.copy(obj)
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, dict | list | set):
+            setattr(saved, f.name, copy.copy(value))
+    return saved
+
+
+def _concat_some(tables: list[pa.Table | None]) -> pa.Table | None:
+    kept = [t for t in tables if t is not None and t.num_rows]
+    if not kept:
+        return next((t for t in tables if t is not None), None)
+    return pa.concat_tables(kept) if len(kept) > 1 else kept[0]
+
+
+@dataclass
+class _Waiting:
+    """One channel's messages not decoded yet: per chunk, the chunk's number, the
+    channel's place among that chunk's channels, and its pieces."""
+
+    groups: list[tuple[int, int, list[Piece]]] = field(default_factory=list)
+    messages: int = 0
+    held: int = 0  # bytes of the buffers the pieces keep
+    rows: int = 0  # the most high-rate rows they can decode to
+    loose: bool = False  # a piece over a small buffer of its own: not to be merged
+
+    def add(self, acc: _Account, chunk: int, place: int, pieces: list[Piece]) -> None:
+        kept: list[Piece] = []
+        for piece in pieces:
+            n = piece[1].size
+            if n == 0:
+                continue
+            payload = int(piece[2].sum())
+            held = piece
+            if piece[0].size < _MIN_SHARED:
+                self.loose = True
+            elif payload * _SPARSE <= piece[0].size:
+                held = merge_pieces([piece])  # a few payloads: copied out of the chunk
+            self.held += held[0].size
+            self.messages += n
+            self.rows += acc.row_bound(n, payload)
+            kept.append(held)
+        if kept:
+            self.groups.append((chunk, place, kept))
+
+    @property
+    def full(self) -> bool:
+        return self.messages >= BATCH_MESSAGES or self.held >= BATCH_BYTES
 
 
 class LogReader:
@@ -558,7 +771,7 @@ class LogReader:
         resolver = Resolver(mapping) if mapping is not None else None
         mapped: list[pa.Table] = []  # mapped features, resolved segment by segment
 
-        def account(cid: int, pieces: list[Piece]) -> None:
+        def open_account(cid: int, pieces: list[Piece]) -> _Account:
             acc = accounts.get(cid)
             if acc is None:
                 channel = raw.channels[cid].channel
@@ -571,13 +784,55 @@ class LogReader:
                     # a guess from the share of the file walked so far
                     n = raw.expected.get(cid) or _guess_total(raw, sum(p[1].size for p in pieces))
                     resolver.expected[channel.topic] = resolver.expected.get(channel.topic, 0) + n
-            table = acc.feed(pieces)
+            return acc
+
+        def keep(acc: _Account, table: pa.Table | None) -> None:
             if table is None or acc.role is None or not table.num_rows:
                 return
             if acc.decoder is not None and acc.role is Role.FEATURE:
                 mapped.append(table)
             else:
                 pending[acc.role].append(table)
+
+        def account(cid: int, pieces: list[Piece]) -> None:
+            acc = open_account(cid, pieces)
+            keep(acc, acc.feed(pieces))
+
+        # Messages not decoded yet, by channel; a channel's rows go to ``mapped`` (mapped
+        # features) or to ``pending[role]``: its destination, as ``keep`` says.
+        waiting: dict[int, _Waiting] = {}
+
+        def destination(acc: _Account) -> Role | None:
+            return None if acc.decoder is not None and acc.role is Role.FEATURE else acc.role
+
+        def decode_waiting(where: Role | None) -> None:
+            """Decode the waiting messages of every channel whose rows go ``where``. One
+            channel: one call. Two or more: chunk by chunk, in the order of the walk, so
+            that their tables come in the order they always did (rows of the same log
+            time from two channels keep that order through the sort)."""
+            cids = [c for c, w in waiting.items() if w.groups and destination(accounts[c]) == where]
+            if not cids:
+                return
+            if len(cids) == 1 and not waiting[cids[0]].loose:
+                acc = accounts[cids[0]]
+                keep(acc, acc.feed_batch([g for _, _, g in waiting[cids[0]].groups]))
+            else:
+                chunks = [(k, at, c, g) for c in cids for k, at, g in waiting[c].groups]
+                for _, _, c, group in sorted(chunks, key=lambda x: (x[0], x[1])):
+                    keep(accounts[c], accounts[c].feed(group))
+            for c in cids:
+                waiting[c] = _Waiting()
+
+        def decode_all() -> None:
+            for where in {destination(accounts[c]) for c, w in waiting.items() if w.groups}:
+                decode_waiting(where)
+
+        def rows_waiting() -> tuple[int, int]:
+            """(high-rate rows decoded and pending, the most rows the waiting messages of
+            high-rate channels can add)."""
+            decoded = sum(t.num_rows for role in _HIGH_RATE for t in pending[role])
+            bound = sum(w.rows for w in waiting.values())
+            return decoded, decoded + bound
 
         def emit(cut: int | None) -> dict[Role, pa.Table]:
             out: dict[Role, pa.Table] = {}
@@ -616,19 +871,41 @@ class LogReader:
             return out
 
         last_cut = -(2**63)
+        chunk = 0
         for chunk_start in walk(self.path, raw):
-            # Decode as we go, so that memory holds decoded columns, not chunk bytes.
-            for cid in [c for c in raw.pending if c in raw.channels]:
-                account(cid, raw.pending.pop(cid))
+            # Decode as we go, so that memory holds decoded columns, not chunk bytes: a
+            # few chunks' worth of messages wait at most (the low-rate channels' copied out
+            # of their chunks), decoded in one call a channel.
+            chunk += 1
+            for place, cid in enumerate([c for c in raw.pending if c in raw.channels]):
+                pieces = raw.pending.pop(cid)
+                acc = open_account(cid, pieces)
+                if not acc.defers:
+                    keep(acc, acc.feed(pieces))
+                    continue
+                w = waiting.setdefault(cid, _Waiting())
+                w.add(acc, chunk, place, pieces)
+                if w.full:
+                    decode_waiting(destination(acc))
             if self.segment_rows is None:
                 continue
-            waiting = sum(t.num_rows for role in _HIGH_RATE for t in pending[role])
-            if waiting < self.segment_rows:
+            # The cut is decided as if every chunk were decoded as it comes: only once the
+            # rows waiting could reach segment_rows are they decoded and counted.
+            decoded, most = rows_waiting()
+            if most < self.segment_rows:
                 continue
+            decode_waiting(Role.TCP_POSE)
+            decode_waiting(Role.JOINT_STATE)
+            decoded, _ = rows_waiting()
+            if decoded < self.segment_rows:
+                continue
+            decode_waiting(Role.PART_EVENT)
             cut = _latest_start(pending[Role.PART_EVENT], last_cut, chunk_start)
             if cut is not None:
+                decode_all()
                 yield emit(cut)
                 last_cut = cut
+        decode_all()
         for cid, buf in raw.channels.items():
             account(cid, buf.pieces)
             buf.pieces = []
