@@ -129,27 +129,48 @@ def path_deviation(
         )
     if not (isinstance(chunk_elements, int | np.integer) and chunk_elements >= 1):
         raise InputShapeError("chunk_elements", "an int >= 1", repr(chunk_elements))
-    offset = np.cumsum(count) - count
-    dist, seg = _nearest(samples, part, offset, count, vertices, chunk_elements)
+    s_count = np.bincount(part, minlength=count.size).astype(np.int64)
+    # Grouped by part already (the pipeline's samples are): no reordering.
+    grouped = part.size < 2 or bool(np.all(part[1:] >= part[:-1]))
+    order = None if grouped else np.argsort(part, kind="stable")
+    planes = np.ascontiguousarray((samples if order is None else samples[order]).T)
+    got = _deviation_grouped(planes, s_count, vertices, count, chunk_elements)
+    if order is None:
+        return got
+    dist = np.empty_like(got.deviation_mm)
+    seg = np.empty_like(got.segment)
+    dist[order] = got.deviation_mm
+    seg[order] = got.segment
+    return PathDeviation(dist, seg)
+
+
+def _deviation_grouped(
+    planes: F64, s_count: I64, vertices: F64, v_count: I64, chunk: int
+) -> PathDeviation:
+    """:func:`path_deviation` of checked samples grouped by part, in part order.
+
+    ``planes`` is ``(3, n)``: the x, y and z coordinates, each contiguous; part ``j``
+    has the ``s_count[j]`` samples after those of the parts before it and the
+    ``v_count[j]`` vertices after theirs."""
+    offset = np.cumsum(v_count) - v_count
+    dist, seg = _nearest(planes, s_count, offset, v_count, vertices, chunk)
     seg[~np.isfinite(dist)] = -1
     return PathDeviation(dist, seg)
 
 
 def _nearest(
-    samples: F64, part_of_sample: I64, wp_offset: I64, wp_count: I64, vertices: F64, chunk: int
+    planes: F64, s_count: I64, wp_offset: I64, wp_count: I64, vertices: F64, chunk: int
 ) -> tuple[F64, I64]:
-    """:func:`path_deviation` on checked arrays, vertices of part ``j`` at
-    ``wp_offset[j]`` onwards."""
-    n_samples = samples.shape[0]
+    """Nearest segments of samples grouped by part (:func:`_deviation_grouped`), vertices
+    of part ``j`` at ``wp_offset[j]`` onwards."""
+    n_samples = planes.shape[1]
     dist = np.full(n_samples, np.nan)
     seg = np.full(n_samples, -1, dtype=np.int64)
     if vertices.shape[0] == 0 or n_samples == 0:
         return dist, seg
-    s_count = np.bincount(part_of_sample, minlength=wp_count.size).astype(np.int64)
     todo = (s_count > 0) & (wp_count > 0)
     if not np.any(todo):
         return dist, seg
-    order = np.argsort(part_of_sample, kind="stable")
     s_start = np.cumsum(s_count) - s_count
     for nv in np.unique(wp_count[todo]).tolist():
         n_seg = max(nv - 1, 1)
@@ -165,15 +186,14 @@ def _nearest(
         # By size, so that a batch's padding to its longest piece stays small.
         by_size = np.argsort(piece_count, kind="stable")
         _group(
-            samples, order, vertices, wp_offset[piece_part[by_size]], piece_start[by_size],
+            planes, vertices, wp_offset[piece_part[by_size]], piece_start[by_size],
             piece_count[by_size], nv, chunk, dist, seg,
         )  # fmt: skip
     return dist, seg
 
 
 def _group(
-    samples: F64,
-    order: I64,
+    planes: F64,
     vertices: F64,
     v_start: I64,
     s_start: I64,
@@ -183,7 +203,7 @@ def _group(
     dist: F64,
     seg: I64,
 ) -> None:
-    """Pieces (vertices from ``v_start``, sorted samples ``order[s_start:][:s_count]``)
+    """Pieces (vertices from ``v_start``, samples ``s_start`` to ``s_start + s_count``)
     of parts with ``nv`` vertices each, batch by batch; writes ``dist`` and ``seg``."""
     n_seg = max(nv - 1, 1)
     bits = max((n_seg - 1).bit_length(), 1)
@@ -198,15 +218,14 @@ def _group(
         hi = lo + max(int(np.searchsorted(cost, chunk, side="right")), 1)
         m = int(s_count[hi - 1])
         _batch(
-            samples, order, vertices, v_start[lo:hi], s_start[lo:hi], s_count[lo:hi], m, nv,
-            n_seg, low, ids[:, :m], dist, seg,
+            planes, vertices, v_start[lo:hi], s_start[lo:hi], s_count[lo:hi], m, nv, n_seg,
+            low, ids[:, :m], dist, seg,
         )  # fmt: skip
         lo = hi
 
 
 def _batch(
-    samples: F64,
-    order: I64,
+    planes: F64,
     vertices: F64,
     v_start: I64,
     s_start: I64,
@@ -221,9 +240,9 @@ def _batch(
 ) -> None:
     n_p = v_start.size
     cols = np.arange(m)
-    # (n_p, m) sample rows; a short piece is padded with its own first sample, which
-    # then gets the same result twice.
-    rows = order[s_start[:, None] + np.where(cols[None, :] < s_count[:, None], cols[None, :], 0)]
+    # (n_p, m) sample positions; a short piece is padded with its own first sample,
+    # which then gets the same result twice.
+    rows = s_start[:, None] + np.where(cols[None, :] < s_count[:, None], cols[None, :], 0)
     v = vertices[v_start[:, None] + np.arange(nv)[None, :]]  # (n_p, nv, 3)
     a = v[:, :-1] if nv > 1 else v
     ab = v[:, 1:] - a if nv > 1 else np.zeros_like(a)
@@ -235,16 +254,16 @@ def _batch(
     length = np.sqrt(len2)
     unit = ab / np.where(length > 0.0, length, 1.0)[:, :, None]  # 0 for a zero length
 
-    p = np.take(samples, rows, axis=0)  # (n_p, m, 3), absolute
+    p = np.take(planes, rows, axis=1)  # (3, n_p, m), absolute
     # Features (x, y, z, 1, |p|²) of the centred samples, (n_p, 5, m).
     feat = np.empty((n_p, 5, m))
-    for i in range(3):
-        np.subtract(p[:, :, i], centre[:, :, i], out=feat[:, i])
+    np.subtract(p.transpose(1, 0, 2), centre.transpose(0, 2, 1), out=feat[:, :3])
     feat[:, 3] = 1.0
     sq = feat[:, 4]
     np.multiply(feat[:, 0], feat[:, 0], out=sq)
+    term = np.empty((n_p, m))
     for i in (1, 2):
-        sq += feat[:, i] * feat[:, i]
+        sq += np.multiply(feat[:, i], feat[:, i], out=term)
     # Rows of the map: D_v = |p|² - 2 v·p + |v|² (vertex v, centred), M_i likewise
     # of segment i's midpoint, c_i = ê_i·p - ê_i·mid_i.
     mat = np.zeros((n_p, nv + 2 * n_seg, 5))
@@ -275,19 +294,20 @@ def _batch(
     # ``|p - a - t (b - a)|`` with ``t`` clamped to [0, 1].
     flat = best + (np.arange(n_p) * a.shape[1])[:, None]
     inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
-    a_flat, ab_flat = a.reshape(-1, 3), ab.reshape(-1, 3)
-    d = [p[:, :, i] - np.take(a_flat[:, i], flat) for i in range(3)]
-    e = [np.take(ab_flat[:, i], flat) for i in range(3)]
-    t = d[0] * e[0]
-    t += d[1] * e[1]
-    t += d[2] * e[2]
-    t *= np.take(inv_len2.reshape(-1), flat)
+    # a, b - a and 1/|b - a|² of every segment as rows, gathered by one index.
+    by_segment = np.concatenate([a.reshape(-1, 3).T, ab.reshape(-1, 3).T, inv_len2.reshape(1, -1)])
+    g = np.take(by_segment, flat, axis=1)  # (7, n_p, m)
+    d, e = p, g[3:6]
+    d -= g[:3]  # p - a
+    t = np.multiply(d[0], e[0])
+    t += np.multiply(d[1], e[1], out=term)
+    t += np.multiply(d[2], e[2], out=term)
+    t *= g[6]
     np.clip(t, 0.0, 1.0, out=t)
-    for i in range(3):
-        e[i] *= t
-        d[i] -= e[i]
-    r2 = d[0] * d[0]
-    r2 += d[1] * d[1]
-    r2 += d[2] * d[2]
+    e *= t
+    d -= e
+    r2 = np.multiply(d[0], d[0])
+    r2 += np.multiply(d[1], d[1], out=term)
+    r2 += np.multiply(d[2], d[2], out=term)
     dist[rows] = np.sqrt(r2, out=r2)
     seg[rows] = best

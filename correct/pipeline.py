@@ -50,7 +50,7 @@ from correct.config import CorrectConfig, MethodOverride, Tolerances
 from correct.dispatch import _setups, _solve
 from correct.geometry import apply, matrix_to_quat, quat_multiply, quat_normalize, quat_to_matrix
 from correct.parts import _find_parts
-from correct.path import path_deviation
+from correct.path import _deviation_grouped
 from correct.schema import FeatureKind, Provenance, Status
 from correct.solvers.surface import dofs_text
 from correct.tables import (
@@ -62,6 +62,7 @@ from correct.tables import (
     _f64_col,
     _i,
     _i64_col,
+    _planes,
     _quat,
     _reason_column,
     _segments_of,
@@ -219,22 +220,35 @@ def correct_log(
     # ---- path: TCP samples inside each part's window
     tcp = t[Role.TCP_POSE]
     tcp_time = _i(tcp, "log_time_ns")
-    tcp_order = np.lexsort((np.arange(tcp_time.size), tcp_time))
-    sorted_time = tcp_time[tcp_order]
+    # Samples come in log order: sorted by time already, then no sort and no reorder.
+    in_order = bool(np.all(tcp_time[1:] >= tcp_time[:-1]))
+    tcp_order = None if in_order else np.lexsort((np.arange(tcp_time.size), tcp_time))
+    sorted_time = tcp_time if tcp_order is None else tcp_time[tcp_order]
     lo = np.searchsorted(sorted_time, parts.start_ns, side="left")
     hi = np.searchsorted(sorted_time, parts.window_end_ns, side="right")
     n_samples = (hi - lo).astype(np.int64)
-    s_part, s_within = _segments_of(n_samples)
-    s_rows = tcp_order[lo[s_part] + s_within]
-    s_xyz = _xyz(tcp)[s_rows]
-    deviation, segment = path_deviation(
-        s_xyz, s_part, p_w, wp_count, chunk_elements=cfg.path_chunk_elements
+    s_part = np.repeat(np.arange(n_parts, dtype=np.int64), n_samples)
+    s_start = np.cumsum(n_samples) - n_samples
+    s_rows = np.arange(s_part.size, dtype=np.int64) + np.repeat(lo - s_start, n_samples)
+    if tcp_order is not None:
+        s_rows = tcp_order[s_rows]
+    s_xyz = _planes(tcp, s_rows)  # (3, n): grouped by part, as path deviation takes them
+    deviation, segment = _deviation_grouped(
+        s_xyz, n_samples, p_w, wp_count, cfg.path_chunk_elements
     )
     has_dev = np.isfinite(deviation)
-    dev_n = np.bincount(s_part[has_dev], minlength=n_parts)
-    dev_sq = np.bincount(s_part[has_dev], weights=deviation[has_dev] ** 2, minlength=n_parts)
+    all_dev = bool(np.all(has_dev))
+    dev_part = s_part if all_dev else s_part[has_dev]
+    dev_value = deviation if all_dev else deviation[has_dev]
+    dev_n = np.bincount(dev_part, minlength=n_parts)
+    dev_sq = np.bincount(dev_part, weights=dev_value**2, minlength=n_parts)
+    # The samples are grouped by part: each part's maximum over its own run.
     dev_max = np.full(n_parts, -np.inf)
-    np.maximum.at(dev_max, s_part[has_dev], deviation[has_dev])
+    runs = np.flatnonzero(n_samples > 0)
+    if runs.size:
+        dev_max[runs] = np.maximum.reduceat(
+            deviation if all_dev else np.where(has_dev, deviation, -np.inf), s_start[runs]
+        )
     with np.errstate(invalid="ignore", divide="ignore"):
         path_rms = np.where(dev_n > 0, np.sqrt(dev_sq / np.maximum(dev_n, 1)), np.nan)
     path_max = np.where(dev_n > 0, dev_max, np.nan)
@@ -405,11 +419,13 @@ def correct_log(
         "part_id": _take(part_id, s_part),
         "part_seq": _i64_col(s_part),
         "log_time_ns": _i64_col(tcp_time[s_rows]),
-        "x_mm": _f64_col(s_xyz[:, 0]),
-        "y_mm": _f64_col(s_xyz[:, 1]),
-        "z_mm": _f64_col(s_xyz[:, 2]),
+        "x_mm": _f64_col(s_xyz[0]),
+        "y_mm": _f64_col(s_xyz[1]),
+        "z_mm": _f64_col(s_xyz[2]),
         "deviation_mm": _f64_col(deviation),
-        "segment": pa.array(segment.astype(np.int32), type=pa.int32(), mask=~has_dev),
+        "segment": pa.array(
+            segment.astype(np.int32), type=pa.int32(), mask=None if all_dev else ~has_dev
+        ),
     }
     path_table = _table(out.PATH, path_cols, s_rows.size, provenance)
     return CorrectResult(

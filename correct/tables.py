@@ -33,8 +33,11 @@ def _canonical(role: Role, table: pa.Table | None) -> pa.Table:
         raise TableSchemaError(
             role.value, f"missing columns {missing}; received columns {table.column_names}"
         )
+    selected = table.select(target.names)
+    if selected.schema.equals(target, check_metadata=True):
+        return selected  # canonical already (as ingest writes it): no cast
     try:
-        return table.select(target.names).cast(target)
+        return selected.cast(target)
     except (pa.ArrowInvalid, pa.ArrowNotImplementedError, pa.ArrowTypeError) as exc:
         raise TableSchemaError(role.value, f"cannot cast to the canonical schema: {exc}") from exc
 
@@ -56,6 +59,14 @@ def _i(table: pa.Table, name: str) -> I64:
 
 def _xyz(table: pa.Table, prefix: str = "") -> F64:
     return np.stack([_f(table, f"{prefix}{c}_mm") for c in "xyz"], axis=-1).reshape(-1, 3)
+
+
+def _planes(table: pa.Table, rows: I64, prefix: str = "") -> F64:
+    """``(3, len(rows))``: the x, y and z coordinates of ``rows``, each contiguous."""
+    out = np.empty((3, rows.size))
+    for i, c in enumerate("xyz"):
+        np.take(_f(table, f"{prefix}{c}_mm"), rows, out=out[i], mode="clip")  # rows valid
+    return out
 
 
 def _quat(table: pa.Table, prefix: str = "") -> F64:
@@ -131,7 +142,9 @@ def _segments_of(counts: I64) -> tuple[I64, I64]:
 
 def _f64_col(values: F64) -> pa.Array:
     v = np.asarray(values, dtype=np.float64)
-    return pa.array(v, type=pa.float64(), mask=np.isnan(v))
+    nan = np.isnan(v)
+    # Without a NaN no mask: the same array (no validity bitmap either way), built faster.
+    return pa.array(v, type=pa.float64(), mask=nan if nan.any() else None)
 
 
 def _i64_col(values: I64, valid: Bool | None = None) -> pa.Array:
@@ -144,8 +157,36 @@ def _table(
 ) -> pa.Table:
     cols = dict(columns)
     for name in ("source_file", "source_sha256", "posetrail_version", "config_hash"):
-        cols[name] = pa.repeat(pa.scalar(getattr(prov, name), pa.string()), n)
+        cols[name] = _repeat(getattr(prov, name), n)
     return pa.Table.from_arrays([cols[f.name] for f in schema], schema=schema)
+
+
+def _repeat(text: str, n: int) -> pa.Array:
+    """``n`` times ``text``: ``pa.repeat``'s array, written as two buffers.
+
+    A path table's provenance columns are some 15 MB a segment: the value bytes are
+    copied in doubling blocks (a few large copies), into Arrow's pool, which keeps its
+    pages from one segment to the next."""
+    data = text.encode()
+    size = n * len(data)
+    if size >= 1 << 31:  # beyond 32-bit offsets: pyarrow's own way
+        return pa.repeat(pa.scalar(text, pa.string()), n)
+    offsets = pa.allocate_buffer(4 * (n + 1))
+    np.multiply(
+        np.arange(n + 1, dtype=np.int32),
+        np.int32(len(data)),
+        out=np.frombuffer(offsets, dtype=np.int32),
+    )
+    values = pa.allocate_buffer(size)
+    if size:
+        out = np.frombuffer(values, dtype=np.uint8)
+        out[: len(data)] = np.frombuffer(data, dtype=np.uint8)
+        done = len(data)
+        while done < size:
+            step = min(done, size - done)
+            out[done : done + step] = out[:step]
+            done += step
+    return pa.StringArray.from_buffers(n, offsets, values)
 
 
 def _reason_column(parts: list[tuple[Bool, npt.NDArray[np.str_]]], n: int) -> pa.Array:
