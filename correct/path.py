@@ -211,17 +211,23 @@ def _group(
     ids = np.ascontiguousarray(
         np.broadcast_to(np.arange(n_seg, dtype=np.int64)[:, None], (n_seg, int(s_count[-1])))
     )
+    batches = []
     lo = 0
     while lo < s_count.size:
         # Largest hi with (hi - lo) · s_count[hi - 1] · n_seg <= chunk (at least one).
         cost = np.arange(1, s_count.size - lo + 1) * s_count[lo:] * n_seg
         hi = lo + max(int(np.searchsorted(cost, chunk, side="right")), 1)
-        m = int(s_count[hi - 1])
+        batches.append((lo, hi, int(s_count[hi - 1])))
+        lo = hi
+    # One work area for the batches' large arrays (the map's output, the features and
+    # the samples): allocated once, not once a batch.
+    n_rows = nv + 2 * n_seg
+    work = np.empty(max((hi - lo) * m for lo, hi, m in batches) * (n_rows + 5 + 3))
+    for lo, hi, m in batches:
         _batch(
             planes, vertices, v_start[lo:hi], s_start[lo:hi], s_count[lo:hi], m, nv, n_seg,
-            low, ids[:, :m], dist, seg,
+            low, ids[:, :m], work, dist, seg,
         )  # fmt: skip
-        lo = hi
 
 
 def _batch(
@@ -235,10 +241,16 @@ def _batch(
     n_seg: int,
     low: np.int64,
     ids: I64,
+    work: F64,
     dist: F64,
     seg: I64,
 ) -> None:
     n_p = v_start.size
+    n_rows = nv + 2 * n_seg
+    k = n_p * m
+    out = work[: k * n_rows].reshape(n_p, n_rows, m)
+    feat = work[k * n_rows : k * (n_rows + 5)].reshape(n_p, 5, m)
+    p = work[k * (n_rows + 5) : k * (n_rows + 8)].reshape(3, n_p, m)
     cols = np.arange(m)
     # (n_p, m) sample positions; a short piece is padded with its own first sample,
     # which then gets the same result twice.
@@ -254,9 +266,8 @@ def _batch(
     length = np.sqrt(len2)
     unit = ab / np.where(length > 0.0, length, 1.0)[:, :, None]  # 0 for a zero length
 
-    p = np.take(planes, rows, axis=1)  # (3, n_p, m), absolute
+    np.take(planes, rows, axis=1, out=p, mode="clip")  # (3, n_p, m), absolute; rows valid
     # Features (x, y, z, 1, |p|²) of the centred samples, (n_p, 5, m).
-    feat = np.empty((n_p, 5, m))
     np.subtract(p.transpose(1, 0, 2), centre.transpose(0, 2, 1), out=feat[:, :3])
     feat[:, 3] = 1.0
     sq = feat[:, 4]
@@ -266,7 +277,7 @@ def _batch(
         sq += np.multiply(feat[:, i], feat[:, i], out=term)
     # Rows of the map: D_v = |p|² - 2 v·p + |v|² (vertex v, centred), M_i likewise
     # of segment i's midpoint, c_i = ê_i·p - ê_i·mid_i.
-    mat = np.zeros((n_p, nv + 2 * n_seg, 5))
+    mat = np.zeros((n_p, n_rows, 5))
     mat[:, :nv, :3] = -2.0 * vc
     mat[:, :nv, 3] = np.einsum("pvi,pvi->pv", vc, vc)
     mat[:, : nv + n_seg, 4] = 1.0
@@ -274,7 +285,7 @@ def _batch(
     mat[:, nv : nv + n_seg, 3] = np.einsum("psi,psi->ps", mid, mid)
     mat[:, nv + n_seg :, :3] = unit
     mat[:, nv + n_seg :, 3] = -np.einsum("psi,psi->ps", unit, mid)
-    out = np.matmul(mat, feat)  # (n_p, nv + 2 n_seg, m)
+    np.matmul(mat, feat, out=out)  # (n_p, nv + 2 n_seg, m)
     d_v = out[:, :nv]
     upper = out[:, nv : nv + n_seg]
     c_sq = out[:, nv + n_seg :]
