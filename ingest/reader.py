@@ -592,11 +592,8 @@ _HIGH_RATE = (Role.TCP_POSE, Role.JOINT_STATE)
 BATCH_MESSAGES = 65_536
 BATCH_BYTES = 4 << 20
 # A piece whose payloads take under 1/_SPARSE of its chunk's buffer is copied out as it
-# waits (the chunk is then free once the other channels are done with it) ...
+# waits (the chunk is then free once the other channels are done with it).
 _SPARSE = 8
-# ... from buffers this large at least; smaller ones (a loose message's record) are
-# decoded as they are, never merged with others.
-_MIN_SHARED = 1 << 16
 _PAD = 256  # zero bytes after the payloads of a buffer merge_pieces makes
 
 
@@ -690,7 +687,6 @@ class _Waiting:
     messages: int = 0
     held: int = 0  # bytes of the buffers the pieces keep
     rows: int = 0  # the most high-rate rows they can decode to
-    loose: bool = False  # a piece over a small buffer of its own: not to be merged
 
     def add(self, acc: _Account, chunk: int, place: int, pieces: list[Piece]) -> None:
         kept: list[Piece] = []
@@ -700,9 +696,7 @@ class _Waiting:
                 continue
             payload = int(piece[2].sum())
             held = piece
-            if piece[0].size < _MIN_SHARED:
-                self.loose = True
-            elif payload * _SPARSE <= piece[0].size:
+            if payload * _SPARSE <= piece[0].size:
                 held = merge_pieces([piece])  # a few payloads: copied out of the chunk
             self.held += held[0].size
             self.messages += n
@@ -813,7 +807,7 @@ class LogReader:
             cids = [c for c, w in waiting.items() if w.groups and destination(accounts[c]) == where]
             if not cids:
                 return
-            if len(cids) == 1 and not waiting[cids[0]].loose:
+            if len(cids) == 1:
                 acc = accounts[cids[0]]
                 keep(acc, acc.feed_batch([g for _, _, g in waiting[cids[0]].groups]))
             else:
