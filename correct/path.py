@@ -31,7 +31,9 @@ How (for a group of parts with the same number of waypoints, ``S`` segments):
    of each other is reported can differ from a direct check.
 
 Work is split into batches of at most ``chunk_elements`` sample × segment pairs, so
-memory stays bounded whatever the number of samples.
+memory stays bounded whatever the number of samples; the batches share one work area.
+What depends on a polyline only (its map, a few numbers per segment) is computed once
+per polyline, in memory proportional to the vertices (some 25 doubles a vertex).
 """
 
 from __future__ import annotations
@@ -192,6 +194,42 @@ def _nearest(
     return dist, seg
 
 
+class _Geometry(NamedTuple):
+    """Per polyline (``n`` of them, ``nv`` vertices, ``S`` segments each) what every
+    batch of its samples needs."""
+
+    mat: F64  # (n, nv + 2 S, 5): the map of step 1 (module docstring)
+    centre: F64  # (n, 1, 3): the vertices' centroid, which the features are taken from
+    half_len2: F64  # (n, S): h_i², a quarter of |b - a|²
+    by_segment: F64  # (7, n S): a, b - a and 1/|b - a|² of every segment, as rows
+
+
+def _geometry(vertices: F64, v_start: I64, nv: int, n_seg: int) -> _Geometry:
+    v = vertices[v_start[:, None] + np.arange(nv)[None, :]]  # (n, nv, 3)
+    a = v[:, :-1] if nv > 1 else v
+    ab = v[:, 1:] - a if nv > 1 else np.zeros_like(a)
+    centre = v.mean(axis=1, keepdims=True)  # (n, 1, 3)
+    vc = v - centre
+    ac = a - centre
+    mid = ac + 0.5 * ab
+    len2 = np.einsum("psi,psi->ps", ab, ab)
+    length = np.sqrt(len2)
+    unit = ab / np.where(length > 0.0, length, 1.0)[:, :, None]  # 0 for a zero length
+    # Rows of the map: D_v = |p|² - 2 v·p + |v|² (vertex v, centred), M_i likewise
+    # of segment i's midpoint, c_i = ê_i·p - ê_i·mid_i.
+    mat = np.zeros((v_start.size, nv + 2 * n_seg, 5))
+    mat[:, :nv, :3] = -2.0 * vc
+    mat[:, :nv, 3] = np.einsum("pvi,pvi->pv", vc, vc)
+    mat[:, : nv + n_seg, 4] = 1.0
+    mat[:, nv : nv + n_seg, :3] = -2.0 * mid
+    mat[:, nv : nv + n_seg, 3] = np.einsum("psi,psi->ps", mid, mid)
+    mat[:, nv + n_seg :, :3] = unit
+    mat[:, nv + n_seg :, 3] = -np.einsum("psi,psi->ps", unit, mid)
+    inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
+    by_segment = np.concatenate([a.reshape(-1, 3).T, ab.reshape(-1, 3).T, inv_len2.reshape(1, -1)])
+    return _Geometry(mat, centre, 0.25 * len2, by_segment)
+
+
 def _group(
     planes: F64,
     vertices: F64,
@@ -211,6 +249,9 @@ def _group(
     ids = np.ascontiguousarray(
         np.broadcast_to(np.arange(n_seg, dtype=np.int64)[:, None], (n_seg, int(s_count[-1])))
     )
+    # The geometry once per polyline, whose pieces share it.
+    polylines, piece_polyline = np.unique(v_start, return_inverse=True)
+    geo = _geometry(vertices, polylines, nv, n_seg)
     batches = []
     lo = 0
     while lo < s_count.size:
@@ -225,15 +266,15 @@ def _group(
     work = np.empty(max((hi - lo) * m for lo, hi, m in batches) * (n_rows + 5 + 3))
     for lo, hi, m in batches:
         _batch(
-            planes, vertices, v_start[lo:hi], s_start[lo:hi], s_count[lo:hi], m, nv, n_seg,
+            planes, geo, piece_polyline[lo:hi], s_start[lo:hi], s_count[lo:hi], m, nv, n_seg,
             low, ids[:, :m], work, dist, seg,
         )  # fmt: skip
 
 
 def _batch(
     planes: F64,
-    vertices: F64,
-    v_start: I64,
+    geo: _Geometry,
+    polyline: I64,
     s_start: I64,
     s_count: I64,
     m: int,
@@ -245,7 +286,7 @@ def _batch(
     dist: F64,
     seg: I64,
 ) -> None:
-    n_p = v_start.size
+    n_p = polyline.size
     n_rows = nv + 2 * n_seg
     k = n_p * m
     out = work[: k * n_rows].reshape(n_p, n_rows, m)
@@ -255,17 +296,7 @@ def _batch(
     # (n_p, m) sample positions; a short piece is padded with its own first sample,
     # which then gets the same result twice.
     rows = s_start[:, None] + np.where(cols[None, :] < s_count[:, None], cols[None, :], 0)
-    v = vertices[v_start[:, None] + np.arange(nv)[None, :]]  # (n_p, nv, 3)
-    a = v[:, :-1] if nv > 1 else v
-    ab = v[:, 1:] - a if nv > 1 else np.zeros_like(a)
-    centre = v.mean(axis=1, keepdims=True)  # (n_p, 1, 3)
-    vc = v - centre
-    ac = a - centre
-    mid = ac + 0.5 * ab
-    len2 = np.einsum("psi,psi->ps", ab, ab)
-    length = np.sqrt(len2)
-    unit = ab / np.where(length > 0.0, length, 1.0)[:, :, None]  # 0 for a zero length
-
+    centre = geo.centre[polyline]
     np.take(planes, rows, axis=1, out=p, mode="clip")  # (3, n_p, m), absolute; rows valid
     # Features (x, y, z, 1, |p|²) of the centred samples, (n_p, 5, m).
     np.subtract(p.transpose(1, 0, 2), centre.transpose(0, 2, 1), out=feat[:, :3])
@@ -275,22 +306,12 @@ def _batch(
     term = np.empty((n_p, m))
     for i in (1, 2):
         sq += np.multiply(feat[:, i], feat[:, i], out=term)
-    # Rows of the map: D_v = |p|² - 2 v·p + |v|² (vertex v, centred), M_i likewise
-    # of segment i's midpoint, c_i = ê_i·p - ê_i·mid_i.
-    mat = np.zeros((n_p, n_rows, 5))
-    mat[:, :nv, :3] = -2.0 * vc
-    mat[:, :nv, 3] = np.einsum("pvi,pvi->pv", vc, vc)
-    mat[:, : nv + n_seg, 4] = 1.0
-    mat[:, nv : nv + n_seg, :3] = -2.0 * mid
-    mat[:, nv : nv + n_seg, 3] = np.einsum("psi,psi->ps", mid, mid)
-    mat[:, nv + n_seg :, :3] = unit
-    mat[:, nv + n_seg :, 3] = -np.einsum("psi,psi->ps", unit, mid)
-    np.matmul(mat, feat, out=out)  # (n_p, nv + 2 n_seg, m)
+    np.matmul(geo.mat[polyline], feat, out=out)  # (n_p, nv + 2 n_seg, m)
     d_v = out[:, :nv]
     upper = out[:, nv : nv + n_seg]
     c_sq = out[:, nv + n_seg :]
     np.multiply(c_sq, c_sq, out=c_sq)
-    np.minimum(c_sq, (0.25 * len2)[:, :, None], out=c_sq)
+    np.minimum(c_sq, geo.half_len2[polyline][:, :, None], out=c_sq)
     upper -= c_sq  # U_i = M_i - min(c_i², h_i²)
     # Vertex v + 1 bounds segment v (it ends there), vertex 0 segment 0.
     np.minimum(upper, d_v[:, 1:] if nv > 1 else d_v, out=upper)
@@ -303,11 +324,7 @@ def _batch(
 
     # Exact distance to the chosen segment, from the absolute coordinates, as
     # ``|p - a - t (b - a)|`` with ``t`` clamped to [0, 1].
-    flat = best + (np.arange(n_p) * a.shape[1])[:, None]
-    inv_len2 = np.where(len2 > 0.0, 1.0 / np.where(len2 > 0.0, len2, 1.0), 0.0)
-    # a, b - a and 1/|b - a|² of every segment as rows, gathered by one index.
-    by_segment = np.concatenate([a.reshape(-1, 3).T, ab.reshape(-1, 3).T, inv_len2.reshape(1, -1)])
-    g = np.take(by_segment, flat, axis=1)  # (7, n_p, m)
+    g = np.take(geo.by_segment, best + (polyline * n_seg)[:, None], axis=1)  # (7, n_p, m)
     d, e = p, g[3:6]
     d -= g[:3]  # p - a
     t = np.multiply(d[0], e[0])

@@ -46,7 +46,8 @@ def _np(table: pa.Table, name: str) -> npt.NDArray[np.generic]:
     column = table.column(name)
     if column.num_chunks == 0:
         return np.asarray(pa.array([], type=column.type).to_numpy(zero_copy_only=False))
-    return np.asarray(column.to_numpy())
+    # Chunks joined by Arrow (faster than numpy's join, into Arrow's pool), then viewed.
+    return np.asarray(column.combine_chunks().to_numpy(zero_copy_only=False))
 
 
 def _f(table: pa.Table, name: str) -> F64:
