@@ -54,6 +54,7 @@ from correct.path import _deviation_grouped
 from correct.schema import FeatureKind, Provenance, Status
 from correct.solvers.surface import dofs_text
 from correct.tables import (
+    I64,
     Bool,
     _asof,
     _canonical,
@@ -91,6 +92,18 @@ class CorrectResult:
     programs: pa.Table
     path: pa.Table
     warnings: tuple[str, ...] = ()
+
+
+def _window_rows(lo: I64, hi: I64, start: I64, total: int) -> I64:
+    """Rows ``lo[j]`` to ``hi[j] - 1`` of every window ``j``, window after window (the
+    window's first at ``start[j]``): a running sum of steps, 1 within a window."""
+    rows = np.ones(total, dtype=np.int64)
+    kept = hi > lo
+    if total:
+        first, last = lo[kept], hi[kept] - 1
+        rows[start[kept]] = first - np.concatenate([[0], last[:-1]])
+        np.cumsum(rows, out=rows)
+    return rows
 
 
 def correct_log(
@@ -229,7 +242,7 @@ def correct_log(
     n_samples = (hi - lo).astype(np.int64)
     s_part = np.repeat(np.arange(n_parts, dtype=np.int64), n_samples)
     s_start = np.cumsum(n_samples) - n_samples
-    s_rows = np.arange(s_part.size, dtype=np.int64) + np.repeat(lo - s_start, n_samples)
+    s_rows = _window_rows(lo, hi, s_start, s_part.size)
     if tcp_order is not None:
         s_rows = tcp_order[s_rows]
     s_xyz = _planes(tcp, s_rows)  # (3, n): grouped by part, as path deviation takes them

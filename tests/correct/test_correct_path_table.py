@@ -86,16 +86,26 @@ def test_samples_out_of_log_order_give_the_same_tables(seed: int) -> None:
 
 
 def test_per_part_statistics_from_the_path_rows() -> None:
-    res = correct_log(_log(np.random.default_rng(7)), PROVENANCE)
+    tabs = _log(np.random.default_rng(7))
+    res = correct_log(tabs, PROVENANCE)
     parts = res.parts.to_pylist()
     assert [p["part_id"] for p in parts] == ["A", "B", "C", "D"]
     assert parts[2]["n_path_samples"] == 0
+    samples = tabs[Role.TCP_POSE]
+    t_all = samples.column("log_time_ns").to_numpy()
+    windows = [(1_000, 2_000), (3_000, 4_000), (5_000, 5_100), (6_000, int(t_all.max()))]
     path = res.path
     for seq, part in enumerate(parts):
         rows = path.filter(pc.equal(path.column("part_seq"), seq))
         dev = np.asarray(rows.column("deviation_mm").to_numpy(zero_copy_only=False), dtype=float)
         assert part["n_path_samples"] == rows.num_rows
-        assert np.all(np.diff(rows.column("log_time_ns").to_numpy()) > 0)
+        # Exactly the samples logged in the part's window, in log order, as logged.
+        inside = (t_all >= windows[seq][0]) & (t_all <= windows[seq][1])
+        assert rows.column("log_time_ns").to_numpy().tolist() == t_all[inside].tolist()
+        for c in ("x_mm", "y_mm", "z_mm"):
+            assert (
+                rows.column(c).to_numpy().tolist() == samples.column(c).to_numpy()[inside].tolist()
+            )
         if part["part_id"] in ("B", "C"):  # no program, no samples: null statistics
             assert part["path_max_mm"] is None and part["path_rms_mm"] is None
             assert rows.column("segment").null_count == rows.num_rows
