@@ -289,7 +289,9 @@ def _batch(
     n_p = polyline.size
     n_rows = nv + 2 * n_seg
     k = n_p * m
-    out = work[: k * n_rows].reshape(n_p, n_rows, m)
+    # The map's output row-major by quantity, (nv + 2 S, n_p, m): each quantity's block
+    # contiguous, so that the element-wise steps below run over whole blocks.
+    out = work[: k * n_rows].reshape(n_rows, n_p, m)
     feat = work[k * n_rows : k * (n_rows + 5)].reshape(n_p, 5, m)
     p = work[k * (n_rows + 5) : k * (n_rows + 8)].reshape(3, n_p, m)
     cols = np.arange(m)
@@ -306,20 +308,20 @@ def _batch(
     term = np.empty((n_p, m))
     for i in (1, 2):
         sq += np.multiply(feat[:, i], feat[:, i], out=term)
-    np.matmul(geo.mat[polyline], feat, out=out)  # (n_p, nv + 2 n_seg, m)
-    d_v = out[:, :nv]
-    upper = out[:, nv : nv + n_seg]
-    c_sq = out[:, nv + n_seg :]
+    np.matmul(geo.mat[polyline], feat, out=out.transpose(1, 0, 2))  # BLAS, strided rows
+    d_v = out[:nv]
+    upper = out[nv : nv + n_seg]
+    c_sq = out[nv + n_seg :]
     np.multiply(c_sq, c_sq, out=c_sq)
-    np.minimum(c_sq, geo.half_len2[polyline][:, :, None], out=c_sq)
+    np.minimum(c_sq, geo.half_len2[polyline].T[:, :, None], out=c_sq)
     upper -= c_sq  # U_i = M_i - min(c_i², h_i²)
     # Vertex v + 1 bounds segment v (it ends there), vertex 0 segment 0.
-    np.minimum(upper, d_v[:, 1:] if nv > 1 else d_v, out=upper)
-    np.minimum(upper[:, 0], d_v[:, 0], out=upper[:, 0])
+    np.minimum(upper, d_v[1:] if nv > 1 else d_v, out=upper)
+    np.minimum(upper[0], d_v[0], out=upper[0])
     keys = upper.view(np.int64)
     np.bitwise_and(keys, ~low, out=keys)
-    np.bitwise_or(keys, ids, out=keys)
-    best = np.min(keys, axis=1)
+    np.bitwise_or(keys, ids[:, None, :], out=keys)
+    best = np.min(keys, axis=0)
     best &= low  # (n_p, m) segment within the part
 
     # Exact distance to the chosen segment, from the absolute coordinates, as
