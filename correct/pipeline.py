@@ -223,12 +223,12 @@ def correct_log(
     wp_part = corrected[wp_part]
     wp_rows = pr_order[msg_first[msg[wp_part]] + wp_within]
     x_m = _xyz(prog)[wp_rows]
-    q_x = quat_normalize(_quat(prog)[wp_rows])
+    q_x = quat_normalize(_quat(prog))[wp_rows]  # row by row: once a program row
     p_o = apply(sol.rotation[wp_part], sol.translation[wp_part], x_m[:, None, :])[:, 0]
     p_w = apply(r_wo[wp_part], t_wo[wp_part], p_o[:, None, :])[:, 0]
     nominal_w = apply(r_wo[wp_part], t_wo[wp_part], x_m[:, None, :])[:, 0]
-    q_om = matrix_to_quat(sol.rotation[wp_part])
-    q_w = quat_normalize(quat_multiply(quat_multiply(q_wo[wp_part], q_om), q_x))
+    q_wm = quat_multiply(q_wo, matrix_to_quat(sol.rotation))  # once a part
+    q_w = quat_normalize(quat_multiply(q_wm[wp_part], q_x))
 
     # ---- path: TCP samples inside each part's window
     tcp = t[Role.TCP_POSE]
