@@ -205,6 +205,7 @@ class _Geometry(NamedTuple):
 
 
 def _geometry(vertices: F64, v_start: I64, nv: int, n_seg: int) -> _Geometry:
+    """The :class:`_Geometry` of the polylines whose ``nv`` vertices start at ``v_start``."""
     v = vertices[v_start[:, None] + np.arange(nv)[None, :]]  # (n, nv, 3)
     a = v[:, :-1] if nv > 1 else v
     ab = v[:, 1:] - a if nv > 1 else np.zeros_like(a)
