@@ -602,6 +602,7 @@ BATCH_BYTES = 4 << 20
 # waits (the chunk is then free once the other channels are done with it).
 _SPARSE = 8
 _PAD = 256  # zero bytes after the payloads of a buffer merge_pieces makes
+_FEW = 256  # messages merged one slice each (numpy's calls cost more for so few)
 
 
 def merge_pieces(pieces: Sequence[Piece]) -> Piece:
@@ -609,6 +610,8 @@ def merge_pieces(pieces: Sequence[Piece]) -> Piece:
     piece's payloads as rows of its longest payload's width (each row holding the bytes
     that follow its payload in the piece's buffer, as there), or the span from its first
     payload to the end of its last where that is smaller; zeros after the last."""
+    if sum(p[1].size for p in pieces) <= _FEW:
+        return _merge_few(pieces)
     plans: list[tuple[int, int, int]] = []  # (row width or 0 for the span, span start, size)
     total = 0
     for buf, starts, lengths, _ in pieces:
@@ -646,6 +649,31 @@ def merge_pieces(pieces: Sequence[Piece]) -> Piece:
     return (
         out,
         np.concatenate(new_starts) if new_starts else np.empty(0, np.int64),
+        np.concatenate([p[2] for p in pieces]),
+        np.concatenate([p[3] for p in pieces]),
+    )
+
+
+def _merge_few(pieces: Sequence[Piece]) -> Piece:
+    """:func:`merge_pieces` of a few payloads (a chunk's part events): a slice each, as
+    rows of the longest payload's width (zeros past the end of a piece's buffer)."""
+    out = bytearray()
+    at: list[int] = []
+    for buf, starts, lengths, _ in pieces:
+        if starts.size == 0:
+            continue
+        width = int(lengths.max())
+        view = buf.data
+        for s in starts.tolist():
+            at.append(len(out))
+            row = view[s : s + width]
+            out += row
+            if len(row) < width:
+                out += bytes(width - len(row))
+    out += bytes(_PAD)
+    return (
+        np.frombuffer(out, dtype=np.uint8),
+        np.asarray(at, dtype=np.int64),
         np.concatenate([p[2] for p in pieces]),
         np.concatenate([p[3] for p in pieces]),
     )

@@ -408,12 +408,16 @@ _ROLES = {
 }
 
 
+@pytest.mark.parametrize("few", [0, 10**9])  # merge_pieces with numpy, or a slice each
 @pytest.mark.parametrize("seed", range(12))
 @pytest.mark.parametrize("role", list(_ROLES))
-def test_a_merged_piece_decodes_as_its_pieces(role: Role, seed: int) -> None:
+def test_a_merged_piece_decodes_as_its_pieces(
+    monkeypatch: pytest.MonkeyPatch, role: Role, seed: int, few: int
+) -> None:
     """Hostile payloads in pieces: the merged piece gives the pieces' rows, reasons and
     slow-path count (a piece its columnar decoder refuses sends the batch piece by
     piece, as before)."""
+    monkeypatch.setattr(reader, "_FEW", few)
     rng = random.Random(seed * 7 + len(role.value))
     pieces = [_piece(list(_payloads(role, rng, rng.randrange(0, 40))), rng) for _ in range(5)]
     name = _ROLES[role]
