@@ -6,9 +6,9 @@ segment before (a run on two threads gained 5-14 %). :class:`ChildReader` runs a
 :class:`~ingest.reader.LogReader` in ``python -m ingest.child`` instead and hands its
 segments over as Arrow IPC files in a spool directory (``/dev/shm`` where there is one),
 which this process maps without copying. It has LogReader's interface (``sha256``,
-``segments()``, then ``report`` and ``n_segments``), and yields the same tables: the
-child is the same reader, and an IPC round trip keeps every buffer, type and schema
-metadata.
+``segments()``, ``last_segment``, then ``report`` and ``n_segments``), and yields the
+same tables: the child is the same reader, and an IPC round trip keeps every buffer,
+type and schema metadata.
 
 The child reads at most ``ahead`` segments past the one this process has taken last, so
 memory stays bounded by a few segments whatever the log's length. Errors in the child
@@ -17,8 +17,9 @@ dies says so with the end of its stderr.
 
 The wire: this process sends the job (a pickle) on the child's stdin, then one byte
 each time it takes a segment; the child answers on stdout with pickles:
-``("segment", k, {role: file})`` per segment, then ``("done", report, n_segments)`` or
-``("error", exception)``. A closed stdin stops the child.
+``("segment", k, {role: file}, last)`` per segment (``last``: no segment follows), then
+``("done", report, n_segments)`` or ``("error", exception)``. A closed stdin stops the
+child.
 """
 
 from __future__ import annotations
@@ -97,6 +98,7 @@ class ChildReader:
         self.path = local.path
         self.report: FileReport | None = None
         self.n_segments = 0
+        self.last_segment = False  # as LogReader's: true with the last segment
         self._spool = tempfile.mkdtemp(prefix="posetrail-segments-", dir=_spool_root())
         self._errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed by close())
         self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
@@ -141,6 +143,7 @@ class ChildReader:
                     ) from None
                 if message[0] == "segment":
                     tables = {Role(role): _load(file) for role, file in message[2].items()}
+                    self.last_segment = message[3]
                     yield tables
                     del tables
                     try:
@@ -212,7 +215,7 @@ def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
                 for role, table in segment.items()
             }
             del segment
-            _send(stdout, ("segment", k, files))
+            _send(stdout, ("segment", k, files, reader.last_segment))
             k += 1
     except Exception as exc:  # handed to the parent, which raises it
         try:

@@ -19,9 +19,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pyarrow as pa
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.records import Schema
-from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from . import wellknown as wk
 from .arrowbuild import empty_table, table_from_columns
@@ -29,8 +27,6 @@ from .cdr_flat import flat_decoder
 from .cdr_joints import cdr_joint_state_by_layout
 from .cdr_tf import decode_tf_columnar
 from .columnar import Part, cdr_pose_stamped
-from .jsonscan import json_decoder
-from .protoscan import protobuf_decoder
 from .schema import SCHEMAS, Role
 
 _NS = 1_000_000_000
@@ -283,6 +279,8 @@ _EXTRACT: dict[Role, Callable[[Any, str, float], list[Row]]] = {
 @functools.lru_cache(maxsize=64)
 def _protobuf_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
     """A parser built from the FileDescriptorSet embedded in the file (not our classes)."""
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
     fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
     pool = descriptor_pool.DescriptorPool()
     for fd in fds.file:
@@ -303,6 +301,8 @@ def _json_parser(_name: str, _data: bytes) -> Callable[[bytes], Any]:
 
 @functools.lru_cache(maxsize=64)
 def _ros2_parser(schema_name: str, schema_data: bytes) -> Callable[[bytes], Any]:
+    from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
+
     schema = Schema(id=0, name=schema_name, encoding=wk.SCHEMA_ENCODING_ROS2MSG, data=schema_data)
     decoder = Ros2DecoderFactory().decoder_for(wk.ENCODING_CDR, schema)
     if decoder is None:
@@ -347,9 +347,15 @@ def _fast_decoder(
     if message_encoding == wk.ENCODING_CDR:
         high_rate = {Role.TCP_POSE: cdr_pose_stamped, Role.JOINT_STATE: cdr_joint_state_by_layout}
         return high_rate.get(role) or flat_decoder(role, schema_name, schema_data)
+    # The JSON and protobuf scanners (and google.protobuf) load with the first channel
+    # that needs them: a ROS 2 log's process does without (~40 ms of imports).
     if message_encoding == wk.ENCODING_JSON:
+        from .jsonscan import json_decoder
+
         return json_decoder(role)
     if message_encoding == wk.ENCODING_PROTOBUF:
+        from .protoscan import protobuf_decoder
+
         return protobuf_decoder(role, schema_name, schema_data)
     return None
 

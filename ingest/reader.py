@@ -30,7 +30,6 @@ import pyarrow.compute as pc
 from mcap.records import Channel, Schema
 
 from . import fastscan as fs
-from . import jsonscan
 from . import wellknown as wk
 from .arrowbuild import empty_table, int64_values, numbers, table_from_rows
 from .decode import decode_channel, supported
@@ -780,6 +779,8 @@ class LogReader:
         self.mapping = mapping if mapping else None
         self.report: FileReport | None = None
         self.n_segments = 0
+        # True from the moment the last segment is handed out (a consumer may finish early)
+        self.last_segment = False
         # Known before any segment, so that outputs can be keyed by it as they are written.
         if sha256 is None:
             sha256 = sha256_of(p) if not p.is_dir() else _bag_digest(bag_files(p))
@@ -790,6 +791,7 @@ class LogReader:
             whole = _read_bag_dir(self.path, self.mapping)
             self.report = whole.report
             self.n_segments = 1
+            self.last_segment = True
             yield whole.tables
             return
         accounts: dict[int, _Account] = {}
@@ -806,6 +808,8 @@ class LogReader:
                 channel = raw.channels[cid].channel
                 acc = accounts[cid] = _Account.for_channel(raw, channel, mapping)
                 if acc.role is Role.TCP_POSE and channel.message_encoding == "json":
+                    from . import jsonscan  # JSON logs only
+
                     jsonscan.hint(channel.topic, raw.expected.get(cid))  # numba or not
                 if resolver is not None and acc.role is Role.TRANSFORM and acc.decoder is None:
                     acc.tf_sink = resolver.tf_sink
@@ -938,7 +942,10 @@ class LogReader:
         for cid, buf in raw.channels.items():
             account(cid, buf.pieces)
             buf.pieces = []
-        yield emit(None)
+        final = emit(None)
+        self.last_segment = True
+        yield final
+        del final
         if resolver is not None:
             raw.problems.extend(resolver.problems)
         self.report = _file_report(self.path, self.sha256, raw, accounts, semantic_lost)

@@ -293,19 +293,46 @@ def process_log(
             def write_segment(k: int, path: pa.Table) -> None:
                 tx.add_table("path", path, parts=kept["parts"][k], piece=k)
 
-            def prepared() -> Iterator[dict[Role, pa.Table]]:
+            def prepared() -> Iterator[tuple[dict[Role, pa.Table], bool]]:
                 for segment in reader.segments():
                     tables = dict(segment)
                     for role, seen in state.items():  # programs and calibrations stay in force
                         seen.append(segment[role])
                         tables[role] = pa.concat_tables(seen)
                     del segment
-                    yield tables
+                    yield tables, reader.last_segment
                     del tables  # before the next segment is read
 
+            def combine() -> CorrectResult:
+                return CorrectResult(
+                    parts=_concat(kept["parts"], out.PARTS),
+                    features=_concat(kept["features"], out.FEATURES),
+                    programs=_concat(kept["programs"], out.PROGRAMS),
+                    path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
+                    warnings=tuple(warnings),
+                )
+
+            stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
+            rel = f"recordings/{stem}-{sha[:12]}.rrd"
+            scratch = tx.scratch_path(rel) if recording else None
+
+            def job(combined: CorrectResult) -> dict[str, Any]:
+                return dict(
+                    parts=combined.parts,
+                    features=combined.features,
+                    programs=combined.programs,
+                    path_samples=combined.path,
+                    lineage={
+                        **meta,
+                        "configuration": json.dumps(_config_dict(config), sort_keys=True),
+                    },
+                    recording_id=f"{sha[:16]}-{chash}",
+                    max_path_points_per_part=DISPLAY_POINTS_PER_PART,
+                )
+
             # With a spare core the recording is written by a child process that imports
-            # rerun now, while this one reads, and encodes the recording while this one
-            # writes the last Parquet files.
+            # rerun now (or since the run began: ``replay.spawn``), while this one reads,
+            # and encodes the recording while this one writes the last Parquet files.
             recorder = None
             if recording and workers > 1:
                 recorder = RecordingWorker.start(
@@ -316,39 +343,28 @@ def process_log(
                         "path_samples": display_schema,
                     }
                 )
+            early: list[CorrectResult] = []  # the result the recorder got before the end
+
+            def step(k: int, tables: dict[Role, pa.Table], last: bool) -> None:
+                path = correct_segment(tables)
+                if last and recorder is not None and scratch is not None:
+                    # The last segment corrected: every table the recording shows is
+                    # complete, so the recorder starts now, before this path is written.
+                    early.append(combine())
+                    recorder.send(scratch, **job(early[0]))
+                write_segment(k, path)
+
             try:
                 _one_in_flight(
                     prepared(),
-                    lambda k, tables: write_segment(k, correct_segment(tables)),
+                    lambda k, item: step(k, *item),
                     background=workers > 1,
                 )
                 report = reader.report
                 assert report is not None
-                combined = CorrectResult(
-                    parts=_concat(kept["parts"], out.PARTS),
-                    features=_concat(kept["features"], out.FEATURES),
-                    programs=_concat(kept["programs"], out.PROGRAMS),
-                    path=_concat(display, display_schema) if recording else out.PATH.empty_table(),
-                    warnings=tuple(warnings),
-                )
-                if recording:
-                    stem = safe_name(Path(name.rstrip("/").rpartition("/")[2]).stem)
-                    rel = f"recordings/{stem}-{sha[:12]}.rrd"
-                    scratch = tx.scratch_path(rel)
-                    job = dict(
-                        parts=combined.parts,
-                        features=combined.features,
-                        programs=combined.programs,
-                        path_samples=combined.path,
-                        lineage={
-                            **meta,
-                            "configuration": json.dumps(_config_dict(config), sort_keys=True),
-                        },
-                        recording_id=f"{sha[:16]}-{chash}",
-                        max_path_points_per_part=DISPLAY_POINTS_PER_PART,
-                    )
-                    if recorder is not None:
-                        recorder.send(scratch, **job)
+                combined = early[0] if early else combine()
+                if recorder is not None and not early and scratch is not None:
+                    recorder.send(scratch, **job(combined))
                 for dataset in ("parts", "features", "programs"):
                     tx.add_table(dataset, getattr(combined, dataset), parts=combined.parts)
                 files, topics = report_tables([report], __version__)
@@ -356,7 +372,7 @@ def process_log(
                 tx.add_table("ingest_topics", topics)
                 if resolved:
                     tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
-                if recording:
+                if recording and scratch is not None:
                     if recorder is not None:
                         recorder.wait()
                     else:
@@ -364,7 +380,7 @@ def process_log(
                         # a recording need not pay it.
                         from replay import write_recording
 
-                        write_recording(scratch, **job)  # type: ignore[arg-type]
+                        write_recording(scratch, **job(combined))
                     tx.add_file(rel, scratch)
                     rrd = store.local_path(rel) if store.local else None
             finally:

@@ -83,6 +83,37 @@ def test_workers_write_the_same_store(
         assert (outcome.recording is None) == (not recording)
 
 
+def test_the_recording_starts_before_the_last_path_is_written(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """On two cores the recording child gets its job once the last segment is corrected,
+    before that segment's path is written, and the store is the same as on one core."""
+    from posetrail.store.commit import Transaction
+    from replay.worker import RecordingWorker
+
+    events: list[str] = []
+    real_send, real_add = RecordingWorker.send, Transaction.add_table
+
+    def send(self: RecordingWorker, *args: Any, **kwargs: Any) -> None:
+        events.append("recording")
+        real_send(self, *args, **kwargs)
+
+    def add_table(self: Transaction, dataset: str, *args: Any, **kwargs: Any) -> None:
+        events.append(dataset)
+        real_add(self, dataset, *args, **kwargs)
+
+    monkeypatch.setattr(RecordingWorker, "send", send)
+    monkeypatch.setattr(Transaction, "add_table", add_table)
+    process_log(log, tmp_path / "w2", CorrectConfig(), segment_rows=SEGMENT_ROWS, workers=2)
+    paths = events.count("path")
+    assert paths >= 4
+    assert events[: paths + 1] == ["path"] * (paths - 1) + ["recording", "path"]
+    events.clear()
+    process_log(log, tmp_path / "w1", CorrectConfig(), segment_rows=SEGMENT_ROWS, workers=1)
+    assert "recording" not in events  # one core: the recording is written in this process
+    assert _data(tmp_path / "w2") == _data(tmp_path / "w1")
+
+
 def test_a_failing_segment_fails_the_log_and_commits_nothing(
     log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -36,6 +36,19 @@ def test_child_gives_the_same_segments_and_report(log: Path) -> None:
     assert there.report == here.report
 
 
+def test_the_last_segment_is_known_when_it_is_handed_out(log: Path) -> None:
+    """``last_segment``: false with every segment but the last, true with the last, in
+    this process and across the child's pipe (a run then starts its recording early)."""
+    for reader in (
+        LogReader(log, segment_rows=SEGMENT_ROWS),
+        ChildReader(log, segment_rows=SEGMENT_ROWS, ahead=2),
+    ):
+        flags = [reader.last_segment for _ in reader.segments()]
+        assert flags == [False] * (len(flags) - 1) + [True] and len(flags) >= 3
+    whole = LogReader(log, segment_rows=None)
+    assert [whole.last_segment for _ in whole.segments()] == [True]
+
+
 def test_child_errors_are_raised_as_themselves(tmp_path: Path) -> None:
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(b"\x89MCAX0\r\n" + bytes(200))
