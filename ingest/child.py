@@ -42,6 +42,7 @@ from ingest.errors import IngestError
 from ingest.pandas_probe import pandas_withheld
 from ingest.reader import FileReport, LogReader, sha256_of
 from ingest.schema import Role
+from ingest.spawn import spawn
 
 if TYPE_CHECKING:
     from ingest.mapping import LogMapping
@@ -100,13 +101,8 @@ class ChildReader:
         self.n_segments = 0
         self.last_segment = False  # as LogReader's: true with the last segment
         self._spool = tempfile.mkdtemp(prefix="posetrail-segments-", dir=_spool_root())
-        self._errors = tempfile.TemporaryFile()  # noqa: SIM115 (closed by close())
-        self._proc: subprocess.Popen[bytes] | None = subprocess.Popen(
-            [sys.executable, "-m", "ingest.child"],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=self._errors,
-        )
+        proc, self._errors = spawn()  # the spare started with the command, if there is one
+        self._proc: subprocess.Popen[bytes] | None = proc
         job = {
             "path": str(local.path),
             "segment_rows": segment_rows,

@@ -224,25 +224,31 @@ def _check_mapping(settings: Settings, logs: Sequence[str | Path], config: Path 
             raise UsageError(f"{config}: {path}: {exc}") from exc
 
 
-def _recording_child_ahead(args: argparse.Namespace) -> None:
-    """Start the recording worker now, before the stages are imported, where the run
-    will use one: one local log, a recording, two or more cores (``replay.spawn``)."""
-    if args.no_recording or args.engine != "local" or len(args.logs) != 1:
-        return
-    if not Path(args.logs[0]).is_file():  # a directory, glob or URI: maybe many logs
+def _children_ahead(logs: Sequence[object], jobs: int | None, recording: bool) -> None:
+    """Start the run's child processes now, before the stages are imported, where its
+    one local log will use them on two or more cores: the recording worker
+    (``replay.spawn``) and, for a big log, the reading child (``ingest.spawn``)."""
+    if len(logs) != 1 or not Path(str(logs[0])).is_file():  # a directory, glob or URI
         return
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
-    if (args.jobs or cores) > 1:
-        from replay.spawn import prestart
+    if (jobs or cores) < 2:
+        return
+    from ingest import spawn as reading
 
-        prestart()
+    if Path(str(logs[0])).stat().st_size >= reading.CHILD_READER_BYTES:
+        reading.prestart()
+    if recording:
+        from replay import spawn as recorder
+
+        recorder.prestart()
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    _recording_child_ahead(args)
+    if args.engine == "local":
+        _children_ahead(args.logs, args.jobs, not args.no_recording)
     from .engines import BatchOptions, run_batch
     from .summary import print_batch_summary
 
@@ -281,6 +287,7 @@ def _cmd_ingest(args: argparse.Namespace) -> int:
     if args.jobs is not None and args.jobs < 1:
         raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
     _check_inputs(args.logs)
+    _children_ahead(args.logs, args.jobs, recording=False)
     settings = _load_settings(args.config)
     _check_mapping(settings, args.logs, args.config)
     mapping = settings.mapping or None

@@ -20,6 +20,7 @@ import pyarrow.compute as pc
 from ingest.child import ChildReader
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
+from ingest.spawn import CHILD_READER_BYTES
 from replay.worker import RecordingWorker
 
 from . import __version__
@@ -116,13 +117,6 @@ def _concat(tables: list[pa.Table], schema: pa.Schema) -> pa.Table:
 
 _T = TypeVar("_T")
 _S = TypeVar("_S")
-
-# A log at least this big is read by a child process when the run has a spare core
-# (``ingest.child``): from about two segments of a 250 Hz cell on, reading segment k + 1
-# there while this process corrects and writes segment k beats the child's start-up
-# (~0.3 s: a Python with numpy and pyarrow); a smaller log is one segment, nothing to
-# overlap.
-CHILD_READER_BYTES = 64 << 20
 
 
 def _reader(

@@ -21,6 +21,7 @@ from __future__ import annotations
 import contextlib
 import importlib.abc
 import json
+import os
 import struct
 import subprocess
 import sys
@@ -35,6 +36,7 @@ from replay.errors import ReplayError
 from replay.spawn import spawn
 
 TABLES = ("parts", "features", "programs", "path_samples")
+NICE = 5  # the child's priority below its parent's (see __main__)
 _LEN = struct.Struct("<Q")
 
 
@@ -223,6 +225,11 @@ class _WithoutPandas(importlib.abc.MetaPathFinder):
 
 
 if __name__ == "__main__":
+    # Below the reading child and the parent: what this process does before its job (the
+    # imports, the warm-up) need only be done by the end of the run, and on two cores it
+    # would otherwise take CPU from the reading, the run's critical path.
+    with contextlib.suppress(OSError, AttributeError):  # AttributeError: not POSIX
+        os.nice(NICE)
     if "pandas" not in sys.modules:
         sys.meta_path.insert(0, _WithoutPandas())
     sys.exit(_serve(sys.stdin.buffer, sys.stdout.buffer))

@@ -237,3 +237,38 @@ def test_run_starts_its_recording_child_first(
     one = ["run", str(log), "--out", str(tmp_path / "t"), "--jobs", "1", "--no-progress"]
     assert main(one) == 0
     assert events == ["child", "log", "log", "log"] and not spawn._spare
+
+
+def test_a_big_log_s_reading_child_starts_first(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A log of ``CHILD_READER_BYTES`` or more on two cores: ``posetrail run`` and
+    ``posetrail ingest`` start its reading child before the log's task begins, and the
+    reader takes that child (one in all); a smaller log starts none."""
+    import posetrail.pipeline as pipeline
+    from ingest import spawn
+
+    events: list[str] = []
+    real_start, real_reader = spawn._start, pipeline._reader
+
+    def counted() -> spawn.Spawned:
+        events.append("child")
+        return real_start()
+
+    def reader(*args: Any, **kwargs: Any) -> Any:
+        events.append("log")
+        return real_reader(*args, **kwargs)
+
+    monkeypatch.setattr(spawn, "_start", counted)
+    monkeypatch.setattr(pipeline, "_reader", reader)
+    monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", 0)
+    monkeypatch.setattr(spawn, "CHILD_READER_BYTES", 0)
+    run = ["run", str(log), "--jobs", "2", "--no-progress", "--no-recording"]
+    assert main([*run, "--out", str(tmp_path / "r")]) == 0
+    assert events == ["child", "log"]
+    assert main(["ingest", str(log), "--jobs", "2", "--out", str(tmp_path / "i")]) == 0
+    assert events == ["child", "log"] * 2 and not spawn._spare
+    monkeypatch.setattr(spawn, "CHILD_READER_BYTES", log.stat().st_size + 1)
+    monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", log.stat().st_size + 1)
+    assert main([*run, "--out", str(tmp_path / "s")]) == 0
+    assert events == ["child", "log"] * 2 + ["log"]  # read in this process
