@@ -1,9 +1,10 @@
 """Read one MCAP log: every record accounted for, every contract channel decoded.
 
-The reader walks the file's records in order with the official ``mcap`` stream reader,
-decompressing chunks itself so that one damaged chunk (bad CRC, does not decompress)
-is skipped and counted instead of ending the read. A file cut off mid-record (a recorder
-killed mid-write) keeps everything before the cut and says where reading stopped.
+The reader walks the file's records in order (:mod:`ingest.walk`: one damaged chunk is
+skipped and counted instead of ending the read; a file cut off mid-record keeps
+everything before the cut and says where reading stopped), decodes each channel's
+messages in batches as they come, cuts the log into segments at part starts and
+accounts for every message: decoded, ignored or lost, and why.
 """
 
 from __future__ import annotations
@@ -12,13 +13,10 @@ import copy
 import dataclasses
 import functools
 import hashlib
-import mmap
 import os
 import re
-import struct
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 from mcap.records import Channel, Schema
 
-from . import fastscan as fs
 from . import wellknown as wk
 from .arrowbuild import empty_table, int64_values, numbers, table_from_rows
 from .decode import decode_channel, supported
@@ -39,8 +36,8 @@ from .mapping import LogMapping
 from .resolve import Resolver
 from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
 from .validate import check_features
+from .walk import MAGIC, Piece, RawLog, walk
 
-_MAGIC = b"\x89MCAP0\r\n"
 I64 = npt.NDArray[np.int64]
 
 
@@ -131,293 +128,6 @@ def sha256_of(path: Path) -> str:
         for block in iter(lambda: fh.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-Piece = tuple[
-    npt.NDArray[np.uint8], npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.int64]
-]
-
-
-@dataclass
-class _ChannelBuf:
-    """One channel's messages: per chunk, (buffer, payload starts, lengths, log times)."""
-
-    channel: Channel
-    pieces: list[Piece] = field(default_factory=list)
-
-    def __len__(self) -> int:
-        return sum(p[1].size for p in self.pieces)
-
-    @property
-    def log_times(self) -> list[int]:
-        return [int(t) for p in self.pieces for t in p[3]]
-
-    @property
-    def payloads(self) -> list[bytes]:
-        return [
-            buf[s : s + n].tobytes()
-            for buf, starts, lengths, _ in self.pieces
-            for s, n in zip(starts.tolist(), lengths.tolist(), strict=True)
-        ]
-
-
-@dataclass
-class RawLog:
-    """Every record ingest found in a file, before any decoding."""
-
-    schemas: dict[int, Schema] = field(default_factory=dict)
-    channels: dict[int, _ChannelBuf] = field(default_factory=dict)
-    # Messages whose channel was never defined, and messages in chunks that failed.
-    orphans: Counter[int] = field(default_factory=Counter)
-    lost_in_chunks: Counter[tuple[int, str]] = field(default_factory=Counter)
-    problems: list[str] = field(default_factory=list)
-    truncated: bool = False
-    damaged: bool = False
-    stopped_at_byte: int | None = None
-    saw_footer: bool = False
-    pending: dict[int, list[Piece]] = field(default_factory=dict)
-    # messages per channel id as the file's summary states them: a hint, never trusted
-    expected: dict[int, int] = field(default_factory=dict)
-    size: int = 0  # bytes in the file
-    walked: int = 0  # ... walked so far (at the last yield of walk)
-
-    def add_messages(
-        self, buf: npt.NDArray[np.uint8], channel: I64, log_time: I64, start: I64, length: I64
-    ) -> None:
-        if channel.size == 0:
-            return
-        first = channel[0]
-        if not (channel != first).any():
-            self.pending.setdefault(int(first), []).append((buf, start, length, log_time))
-            return
-        # by channel in ascending id, each in message order: one stable sort, not a mask
-        # a channel (half the time of np.unique and the masks, a chunk of four channels)
-        order = np.argsort(channel, kind="stable")
-        by = channel[order]
-        cut = (np.flatnonzero(by[1:] != by[:-1]) + 1).tolist()
-        bounds = [0, *cut, by.size]
-        for cid, a, b in zip(by[[0, *cut]].tolist(), bounds[:-1], bounds[1:], strict=True):
-            idx = order[a:b]
-            self.pending.setdefault(cid, []).append((buf, start[idx], length[idx], log_time[idx]))
-
-    def finish(self) -> None:
-        """Attach messages to channels (defined anywhere in the file) or count orphans."""
-        for cid, pieces in self.pending.items():
-            buf = self.channels.get(cid)
-            if buf is None:
-                self.orphans[cid] += sum(p[1].size for p in pieces)
-            else:
-                buf.pieces.extend(pieces)
-        self.pending.clear()
-
-
-_KNOWN_OPS = frozenset(range(0x01, 0x10))
-
-
-def _register(raw: RawLog, op: int, data: Any, body: int) -> None:
-    if op == fs.OP_SCHEMA:
-        schema = fs.parse_schema(data, body)
-        raw.schemas.setdefault(schema.id, schema)
-    elif op == fs.OP_CHANNEL:
-        channel = fs.parse_channel(data, body)
-        raw.channels.setdefault(channel.id, _ChannelBuf(channel))
-
-
-def _walk_into(raw: RawLog, data: bytes, records: list[tuple[int, int, int]]) -> None:
-    """Register schemas and channels and collect messages from walked records."""
-    cids: list[int] = []
-    times: list[int] = []
-    starts: list[int] = []
-    lens: list[int] = []
-    for op, body, length in records:
-        if op == fs.OP_MESSAGE:
-            cid, t, start, n = fs.loose_message(data, body, length)
-            cids.append(cid)
-            times.append(t)
-            starts.append(start)
-            lens.append(n)
-        else:
-            _register(raw, op, data, body)
-    if cids:
-        raw.add_messages(
-            np.frombuffer(data, dtype=np.uint8),
-            np.asarray(cids, dtype=np.int64),
-            np.asarray(times, dtype=np.int64),
-            np.asarray(starts, dtype=np.int64),
-            np.asarray(lens, dtype=np.int64),
-        )
-
-
-def _take_chunk(raw: RawLog, data: bytes, index: list[tuple[int, I64, I64]]) -> None:
-    """Messages of one decompressed chunk, located by its indexes where they agree."""
-    if index:
-        offsets = np.sort(np.concatenate([off for _, _, off in index]))
-        hdr = fs.indexed_messages(data, offsets)
-    else:
-        hdr = None
-    if hdr is None:
-        _walk_into(raw, data, fs.walk_records(data, 0, len(data)))
-        return
-    channel, log_time, start, length = hdr
-    ends = start + length
-    # Walk only the gaps between indexed messages: schemas, channels, unindexed records.
-    gap_from = np.concatenate([[0], ends])
-    gap_to = np.concatenate([offsets, [len(data)]])
-    has_gap = gap_to > gap_from
-    records: list[tuple[int, int, int]] = []
-    for a, b in zip(gap_from[has_gap].tolist(), gap_to[has_gap].tolist(), strict=True):
-        records.extend(fs.walk_records(data, a, b))
-    _walk_into(raw, data, records)
-    raw.add_messages(np.frombuffer(data, dtype=np.uint8), channel, log_time, start, length)
-
-
-def scan(path: str | os.PathLike[str]) -> RawLog:
-    """Walk a file's records; keep every message, count what could not be read."""
-    raw = RawLog()
-    for _ in walk(Path(path), raw):
-        pass
-    return raw
-
-
-def _release(mm: mmap.mmap, start: int, stop: int) -> None:
-    """Drop the mapped pages already read: file pages would otherwise count as resident
-    memory for as long as the file is mapped, so RSS would grow with the log."""
-    start -= start % mmap.PAGESIZE
-    stop -= stop % mmap.PAGESIZE
-    if stop > start and hasattr(mmap, "MADV_DONTNEED"):
-        mm.madvise(mmap.MADV_DONTNEED, start, stop - start)
-
-
-def _recover_partial_chunk(raw: RawLog, mm: mmap.mmap, pos: int, size: int) -> None:
-    """The complete messages of a chunk the recorder was still writing when it died."""
-    data = fs.decompress_partial_chunk(mm, pos + 9, size)
-    records = fs.complete_records(data) if data else []
-    n = sum(1 for op, _b, _l in records if op == fs.OP_MESSAGE)
-    if not records:
-        return
-    try:
-        _walk_into(raw, data, records)
-    except (ValueError, struct.error, UnicodeDecodeError) as exc:
-        raw.problems.append(f"partial chunk at byte {pos} unusable: {exc}")
-        return
-    raw.problems.append(f"recovered {n} complete message(s) from the partial chunk at byte {pos}")
-
-
-@functools.cache
-def _pool() -> ThreadPoolExecutor:
-    """The thread that decompresses the next chunk while the last one is decoded."""
-    return ThreadPoolExecutor(1, thread_name_prefix="decompress")
-
-
-def walk(path: Path, raw: RawLog) -> Iterator[int]:
-    """Walk a file's records into ``raw``, yielding after each chunk its start time.
-
-    Between yields the caller may take messages out of ``raw.pending`` (those of channels
-    already defined) to decode them as it goes; at the end the rest is attached to the
-    channels (``raw.finish``).
-    """
-    try:
-        mm, size = fs.open_map(path)
-    except (OSError, ValueError) as exc:
-        raise UnreadableLogError(str(path), f"cannot be read: {exc}") from exc
-    if mm[: len(_MAGIC)] != _MAGIC:
-        raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
-    raw.expected = fs.channel_message_counts(mm, size)
-    raw.size = size
-    pos = len(_MAGIC)
-    chunk: bytes | None = None
-    chunk_start = 0
-    flushed: int | None = None
-    released = 0
-    index: list[tuple[int, I64, I64]] = []
-    lost_reason: str | None = None  # while the MessageIndex records of a bad chunk follow
-
-    def flush() -> None:
-        nonlocal chunk, flushed
-        if chunk is not None:
-            try:
-                _take_chunk(raw, chunk, index)
-            except (ValueError, struct.error, UnicodeDecodeError) as exc:
-                raw.damaged = True
-                raw.problems.append(f"chunk records malformed: {exc}")
-            chunk = None
-            flushed = chunk_start
-        index.clear()
-
-    while True:
-        if pos + 9 > size:
-            raw.truncated = True
-            raw.stopped_at_byte = pos
-            where = "with no footer" if pos == size else f"inside a record header at {pos}"
-            raw.problems.append(f"file ends at byte {size} {where}")
-            break
-        op, length = struct.unpack_from("<BQ", mm, pos)
-        body, end = pos + 9, pos + 9 + length
-        if op not in _KNOWN_OPS and op != 0x80 and end > size:
-            raw.damaged = True
-            raw.stopped_at_byte = pos
-            raw.problems.append(f"garbage record (opcode 0x{op:02x}) at byte {pos}: reading stops")
-            break
-        if end > size:
-            raw.truncated = True
-            raw.stopped_at_byte = pos
-            raw.problems.append(f"record at byte {pos} runs past the end of the file ({size})")
-            if op == fs.OP_CHUNK:
-                flush()
-                _recover_partial_chunk(raw, mm, pos, size)
-            break
-        try:
-            if op == fs.OP_MESSAGE_INDEX:
-                cid, times, offs = fs.message_index_entries(mm, body, length)
-                if lost_reason is not None:
-                    raw.lost_in_chunks[(cid, lost_reason)] += offs.size
-                elif chunk is not None:
-                    index.append((cid, times, offs))
-                pos = end
-                continue
-            flush()
-            ahead = None
-            if flushed is not None:
-                _release(mm, released, pos)
-                released = pos - pos % mmap.PAGESIZE
-                if op == fs.OP_CHUNK:  # decompressed (GIL released) while the last decodes
-                    ahead = _pool().submit(fs.decompress_chunk, mm, body, length)
-                raw.walked = pos
-                yield flushed
-                flushed = None
-            lost_reason = None
-            if op == fs.OP_CHUNK:
-                try:
-                    (chunk_start,) = struct.unpack_from("<Q", mm, body)
-                    chunk = ahead.result() if ahead else fs.decompress_chunk(mm, body, length)
-                except fs.ChunkError as exc:
-                    raw.damaged = True
-                    lost_reason = f"damaged chunk at byte {pos}: {exc}"
-                    raw.problems.append(lost_reason)
-            elif op == fs.OP_MESSAGE:
-                data = mm[body:end]
-                cid, t, start, n = fs.loose_message(data, 0, length)
-                raw.add_messages(
-                    np.frombuffer(data, dtype=np.uint8),
-                    np.asarray([cid], dtype=np.int64),
-                    np.asarray([t], dtype=np.int64),
-                    np.asarray([start], dtype=np.int64),
-                    np.asarray([n], dtype=np.int64),
-                )
-            elif op in (fs.OP_SCHEMA, fs.OP_CHANNEL):
-                _register(raw, op, mm, body)
-            elif op == fs.OP_FOOTER:
-                raw.saw_footer = True
-                break
-        except (ValueError, struct.error, UnicodeDecodeError) as exc:
-            raw.damaged = True
-            raw.problems.append(f"malformed record (opcode 0x{op:02x}) at byte {pos}: {exc}")
-        pos = end
-    flush()
-    raw.walked = size
-    if flushed is not None:
-        yield flushed
-    raw.finish()
 
 
 @dataclass
@@ -772,7 +482,7 @@ class LogReader:
             raise UnreadableLogError(str(p), "no such file")
         if not p.is_dir():
             size = p.stat().st_size
-            if size < len(_MAGIC):
+            if size < len(MAGIC):
                 raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
         self.path = p
         self.segment_rows = segment_rows

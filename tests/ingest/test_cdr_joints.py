@@ -14,7 +14,7 @@ import pytest
 from ingest import wellknown as wk
 from ingest.cdr_joints import _MAX_LAYOUTS, cdr_joint_state_by_layout
 from ingest.columnar import cdr_joint_state
-from ingest.reader import scan
+from ingest.walk import scan
 from tests.ingest.test_fastpaths import TOPIC, _compare, _ros2, _stamp
 
 NAME = "sensor_msgs/msg/JointState"

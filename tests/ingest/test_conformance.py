@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from ingest.reader import read_log, scan
+from ingest.reader import read_log
+from ingest.walk import scan
 
 # shared/ lies beside the checkout (as in CI); POSETRAIL_SHARED points elsewhere.
 _SHARED = Path(os.environ.get("POSETRAIL_SHARED", Path(__file__).resolve().parents[3] / "shared"))

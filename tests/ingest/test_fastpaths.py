@@ -17,7 +17,8 @@ from mcap.writer import CompressionType, Writer
 
 from ingest import wellknown as wk
 from ingest.decode import decode_channel
-from ingest.reader import read_log, scan
+from ingest.reader import read_log
+from ingest.walk import scan
 
 T0 = 1_765_000_000_000_000_000
 TOPIC = "/robot/state"
