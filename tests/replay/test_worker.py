@@ -81,11 +81,8 @@ def test_worker_without_a_whole_job_writes_nothing(tmp_path: Path, tables: Table
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_spare_started_ahead_takes_the_job(
-    tmp_path: Path, tables: Tables, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """``spawn.prestart`` (the run's first step) starts the child that the worker then
-    uses: one process in all, and the recording it writes is whole."""
+def _count_starts(monkeypatch: pytest.MonkeyPatch) -> list[subprocess.Popen[bytes]]:
+    """The worker processes started from now on, in order."""
     started: list[subprocess.Popen[bytes]] = []
     real = spawn._start
 
@@ -95,6 +92,15 @@ def test_a_spare_started_ahead_takes_the_job(
         return got
 
     monkeypatch.setattr(spawn, "_start", counted)
+    return started
+
+
+def test_a_spare_started_ahead_takes_the_job(
+    tmp_path: Path, tables: Tables, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``spawn.prestart`` (the run's first step) starts the child that the worker then
+    uses: one process in all, and the recording it writes is whole."""
+    started = _count_starts(monkeypatch)
     spawn.prestart()
     spawn.prestart()  # one spare at most
     assert len(started) == 1
@@ -111,15 +117,7 @@ def test_a_spare_started_ahead_takes_the_job(
 def test_a_dead_spare_is_replaced_and_an_untaken_one_killed(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    started: list[subprocess.Popen[bytes]] = []
-    real = spawn._start
-
-    def counted() -> spawn.Spawned:
-        got = real()
-        started.append(got[0])
-        return got
-
-    monkeypatch.setattr(spawn, "_start", counted)
+    started = _count_starts(monkeypatch)
     spawn.prestart()
     started[0].kill()
     started[0].wait()
