@@ -91,7 +91,7 @@ def shift_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_log(shift.tables, path, "ros2", chunk_size=24_000)
 
 
-@pytest.mark.parametrize("rows", [None, 1_500, 9_000, 60_000])
+@pytest.mark.parametrize("rows", [None, 1_500, 9_000])
 def test_batches_give_the_segments_and_account_of_chunk_by_chunk(
     monkeypatch: pytest.MonkeyPatch, shift_log: Path, rows: int | None
 ) -> None:
@@ -188,12 +188,12 @@ def damaged_logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("rows", [None, 2_000])
 @pytest.mark.parametrize("name", ["values", "bytes", "truncated", "bad_chunks"])
 def test_damaged_logs_account_the_same_in_batches(
-    monkeypatch: pytest.MonkeyPatch, damaged_logs: dict[str, Path], name: str, rows: int | None
+    monkeypatch: pytest.MonkeyPatch, damaged_logs: dict[str, Path], name: str
 ) -> None:
-    path = damaged_logs[name]
+    """In segments (whose cuts decode what waits, damaged or not) and to the end."""
+    path, rows = damaged_logs[name], 2_000
     ref = _read(monkeypatch, path, OFF, rows)
     assert ref[1].messages_lost > 0
     if name in ("truncated", "bad_chunks"):

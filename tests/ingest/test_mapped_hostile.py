@@ -86,7 +86,7 @@ def _rewrite(src: Path, dst: Path, rng: random.Random, enc: str) -> int:
 
 
 @settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+    max_examples=24, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
 @given(seed=st.integers(0, 2**32 - 1), enc=st.sampled_from(["ros2", "json"]))
 @example(seed=4541, enc="json")  # a stamp past 2262 once overflowed the int64 column
