@@ -29,7 +29,7 @@ from mcap.records import Channel, Schema
 
 from . import wellknown as wk
 from .arrowbuild import empty_table, int64_values, numbers, table_from_rows
-from .decode import decode_channel, supported
+from .decode import Decoded, decode_channel, supported
 from .errors import UnreadableLogError
 from .mapped import MAPPED_FEATURES, MappedDecoder
 from .mapping import LogMapping
@@ -227,19 +227,10 @@ class _Account:
             if not pieces:  # the rest (irregular messages) are decoded one by one below
                 return None
         if self.decoder is not None:
-            return self._feed_mapped(self.decoder, pieces)
-        got = decode_channel(
-            self.role,
-            self.channel.message_encoding,
-            self.schema.name,
-            self.schema.data,
-            self.channel.topic,
-            pieces,
-        )
-        self.lost += got.n_lost
-        self.slow += got.slow
-        self.reasons.update(got.lost)
-        return got.table
+            before = self.decoder.one_by_one
+            decoded = self.decoder.decode(pieces)
+            return self._count_mapped(decoded, self.decoder.one_by_one - before)
+        return self._count(self._decode(pieces))
 
     def feed_batch(self, groups: Sequence[list[Piece]]) -> pa.Table | None:
         """Account for the messages of several chunks at once (``groups``: each chunk's
@@ -262,14 +253,16 @@ class _Account:
                 self.decoder = saved
                 return _concat_some([self.feed(g) for g in groups])
             self.read += n
-            self.slow += self.decoder.one_by_one - before
-            self.lost += sum(lost.values())
-            self.ignored += sum(ignored.values())
-            self.reasons.update(lost)
-            self.reasons.update(ignored)
-            return table
+            return self._count_mapped((table, lost, ignored), self.decoder.one_by_one - before)
+        got = self._decode(pieces, merged)
+        if len(got.lost.keys() - self.reasons.keys()) > 1:
+            return _concat_some([self.feed(g) for g in groups])
+        self.read += n
+        return self._count(got)
+
+    def _decode(self, pieces: list[Piece], merged: Piece | None = None) -> Decoded:
         assert self.role is not None and self.schema is not None
-        got = decode_channel(
+        return decode_channel(
             self.role,
             self.channel.message_encoding,
             self.schema.name,
@@ -278,18 +271,20 @@ class _Account:
             pieces,
             merged=merged,
         )
-        if len(got.lost.keys() - self.reasons.keys()) > 1:
-            return _concat_some([self.feed(g) for g in groups])
-        self.read += n
+
+    def _count(self, got: Decoded) -> pa.Table:
+        """The rows of one decode call, its losses and slow-path messages counted."""
         self.lost += got.n_lost
         self.slow += got.slow
         self.reasons.update(got.lost)
         return got.table
 
-    def _feed_mapped(self, decoder: MappedDecoder, pieces: list[Piece]) -> pa.Table:
-        before = decoder.one_by_one
-        table, lost, ignored = decoder.decode(pieces)
-        self.slow += decoder.one_by_one - before
+    def _count_mapped(
+        self, decoded: tuple[pa.Table, Counter[str], Counter[str]], slow: int
+    ) -> pa.Table:
+        """The same for a mapped channel's decoder (its losses and its ignored rows)."""
+        table, lost, ignored = decoded
+        self.slow += slow
         self.lost += sum(lost.values())
         self.ignored += sum(ignored.values())
         self.reasons.update(lost)
