@@ -3,8 +3,8 @@
 everything that could not be read counted.
 
 The walk decompresses chunks itself (one damaged chunk, a bad CRC or one that does not
-decompress, is skipped and counted instead of ending the read) on a thread of its own
-while the last one is taken apart, reads a chunk's messages by its message indexes where
+decompress, is skipped and counted instead of ending the read), up to four ahead on two
+threads while the last one is taken apart and decoded, reads a chunk's messages by its message indexes where
 they agree with it, and keeps everything before a cut (a recorder killed mid-write),
 saying where reading stopped. :mod:`ingest.reader` decodes the pieces as they come.
 """
@@ -17,7 +17,7 @@ import os
 import struct
 from collections import Counter
 from collections.abc import Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -202,10 +202,63 @@ def _recover_partial_chunk(raw: RawLog, mm: mmap.mmap, pos: int, size: int) -> N
     raw.problems.append(f"recovered {n} complete message(s) from the partial chunk at byte {pos}")
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - platforms without affinity
+        return os.cpu_count() or 1
+
+
 @functools.cache
 def _pool() -> ThreadPoolExecutor:
-    """The thread that decompresses the next chunk while the last one is decoded."""
-    return ThreadPoolExecutor(1, thread_name_prefix="decompress")
+    """The threads that decompress the chunks ahead while the walk takes the last one
+    apart and its caller decodes it (zstd and the CRC release the GIL): two on two cores
+    or more, where a 1M-pose JSON log waited 0.39 s of its 1.0 s for one thread."""
+    return ThreadPoolExecutor(min(2, _cores()), thread_name_prefix="decompress")
+
+
+class _Ahead:
+    """Chunks decompressed ahead of the walk: the record headers after the walk's are
+    read, ``DEPTH`` chunks at most, and each chunk's decompression is handed to the pool.
+    The look stops at what the walk itself must judge (a record running past the end of
+    the file, the data's end, the footer); a chunk not looked at is decompressed by the
+    walk when it gets there, as is one whose decompression failed (to the same error)."""
+
+    DEPTH = 4
+
+    def __init__(self, mm: mmap.mmap, size: int) -> None:
+        self.mm, self.size = mm, size
+        self.at = len(MAGIC)  # the next record header to look at
+        self.done = False
+        self.futures: dict[int, Future[bytes]] = {}  # chunk body position -> its records
+
+    def fill(self, pos: int) -> None:
+        """Look ahead from ``pos`` (the walk's next record) for as many chunks as fit."""
+        self.at = max(self.at, pos)
+        while not self.done and len(self.futures) < self.DEPTH:
+            if self.at + 9 > self.size:
+                self.done = True
+                break
+            op, length = struct.unpack_from("<BQ", self.mm, self.at)
+            end = self.at + 9 + length
+            if end > self.size or op in (fs.OP_DATA_END, fs.OP_FOOTER):
+                self.done = True
+                break
+            if op == fs.OP_CHUNK:
+                body = self.at + 9
+                self.futures[body] = _pool().submit(fs.decompress_chunk, self.mm, body, length)
+            self.at = end
+
+    def take(self, body: int, length: int) -> bytes:
+        """The records of the chunk at ``body``; raises fs.ChunkError."""
+        future = self.futures.pop(body, None)
+        return future.result() if future else fs.decompress_chunk(self.mm, body, length)
+
+    def close(self) -> None:
+        """Drop what the walk did not reach (it stopped early, or its caller did)."""
+        for future in self.futures.values():
+            future.cancel()
+        self.futures.clear()
 
 
 def walk(path: Path, raw: RawLog) -> Iterator[int]:
@@ -223,6 +276,15 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
         raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
     raw.expected = fs.channel_message_counts(mm, size)
     raw.size = size
+    ahead = _Ahead(mm, size)
+    try:
+        yield from _records(raw, mm, size, ahead)
+    finally:
+        ahead.close()
+
+
+def _records(raw: RawLog, mm: mmap.mmap, size: int, ahead: _Ahead) -> Iterator[int]:
+    """:func:`walk`'s loop over the records of the mapped file."""
     pos = len(MAGIC)
     chunk: bytes | None = None
     chunk_start = 0
@@ -275,12 +337,10 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
                 pos = end
                 continue
             flush()
-            ahead = None
             if flushed is not None:
                 _release(mm, released, pos)
                 released = pos - pos % mmap.PAGESIZE
-                if op == fs.OP_CHUNK:  # decompressed (GIL released) while the last decodes
-                    ahead = _pool().submit(fs.decompress_chunk, mm, body, length)
+                ahead.fill(pos)  # decompressed (GIL released) while the last decodes
                 raw.walked = pos
                 yield flushed
                 flushed = None
@@ -288,7 +348,8 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
             if op == fs.OP_CHUNK:
                 try:
                     (chunk_start,) = struct.unpack_from("<Q", mm, body)
-                    chunk = ahead.result() if ahead else fs.decompress_chunk(mm, body, length)
+                    ahead.fill(end)
+                    chunk = ahead.take(body, length)
                 except fs.ChunkError as exc:
                     raw.damaged = True
                     lost_reason = f"damaged chunk at byte {pos}: {exc}"
