@@ -18,6 +18,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from ingest.child import ChildReader
+from ingest.errors import IngestError
 from ingest.reader import FileReport, LogReader, report_tables
 from ingest.schema import Role
 from ingest.spawn import CHILD_READER_BYTES
@@ -119,6 +120,10 @@ _T = TypeVar("_T")
 _S = TypeVar("_S")
 
 
+def _in_child(source: Path, workers: int) -> bool:
+    return workers > 1 and source.is_file() and source.stat().st_size >= CHILD_READER_BYTES
+
+
 def _reader(
     source: Path,
     segment_rows: int | None,
@@ -126,10 +131,50 @@ def _reader(
     sha256: str | None,
     workers: int,
 ) -> LogReader | ChildReader:
-    """The log's reader: in this process, or with a spare core and a big log, a child."""
-    if workers > 1 and source.is_file() and source.stat().st_size >= CHILD_READER_BYTES:
+    """The log's reader: in this process, or with a spare core and a big log, a child
+    (the one :func:`start_reading` started for it, if it did)."""
+    for i, (key, early) in enumerate(_early):
+        if key == (source.resolve(), segment_rows, id(mapping)) and sha256 == early.sha256:
+            del _early[i]
+            return early
+    if _in_child(source, workers):
         return ChildReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
     return LogReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+
+
+# Readers started before their log was hashed, with what they read: (the file, the
+# segment rows, the mapping's id), until :func:`process_log` takes one.
+_early: list[tuple[tuple[Path, int | None, int], ChildReader]] = []
+
+
+def start_reading(
+    source: Path,
+    workers: int,
+    *,
+    segment_rows: int | None = SEGMENT_ROWS,
+    mapping: LogMapping | None = None,
+) -> str | None:
+    """For a log that :func:`process_log` with these arguments would read in a child:
+    start that child reading now, hash the log while it reads (0.28 s for the 8-hour
+    shift, otherwise spent before the reading began), and give the digest; the call of
+    :func:`process_log` with the same log, arguments and digest takes the reader, and
+    :func:`drop_early_readers` stops one nobody took (the log was current). None where
+    the log would be read in this process, or cannot be read (``process_log`` says why).
+    """
+    try:
+        if not _in_child(source, workers):
+            return None
+        reader = ChildReader(source, segment_rows=segment_rows, mapping=mapping)
+    except (OSError, IngestError):
+        return None
+    _early.append(((source.resolve(), segment_rows, id(mapping)), reader))
+    return reader.sha256
+
+
+def drop_early_readers() -> None:
+    """Stop the readers :func:`start_reading` started that no run took."""
+    while _early:
+        _early.pop()[1].close()
 
 
 # The GIL switch interval while a log runs on two threads. Both threads run many short

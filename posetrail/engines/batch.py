@@ -19,6 +19,7 @@ from typing import Any, TextIO
 from correct import CorrectConfig
 from posetrail.config import default_jobs
 from posetrail.errors import UsageError
+from posetrail.pipeline import SEGMENT_ROWS, drop_early_readers, start_reading
 from posetrail.progress import Progress
 from posetrail.store import Recovery, open_store
 
@@ -115,16 +116,22 @@ def run_batch(
     done: dict[int, LogSummary] = {}
     todo: list[int] = []
     # Local inputs are hashed here, in threads (hashlib releases the GIL), so a rerun
-    # that has nothing to do never starts a worker; the workers get the digest.
-    digests = hash_local(tasks, jobs)
-    for i, task in enumerate(tasks):
-        sha = digests.get(i)
-        if sha is not None and not opts.force and store.is_current(sha, key, opts.recording):
-            done[i] = LogSummary(task.name, SKIPPED, sha)
-            progress.advance(skipped=True)
-        else:
-            tasks[i] = replace(task, sha256=sha)
-            todo.append(i)
+    # that has nothing to do never starts a worker; the workers get the digest. A lone
+    # big log on two cores or more is read by a child: that child starts reading first,
+    # while the log is hashed, and is stopped if the log turns out to be current.
+    digests = _read_early(tasks, jobs, opts.engine) or hash_local(tasks, jobs)
+    try:
+        for i, task in enumerate(tasks):
+            sha = digests.get(i)
+            if sha is not None and not opts.force and store.is_current(sha, key, opts.recording):
+                done[i] = LogSummary(task.name, SKIPPED, sha)
+                progress.advance(skipped=True)
+            else:
+                tasks[i] = replace(task, sha256=sha)
+                todo.append(i)
+    except BaseException:
+        drop_early_readers()
+        raise
 
     def on_done(summary: LogSummary) -> None:
         progress.advance(
@@ -150,7 +157,22 @@ def run_batch(
         else:
             ran = run_local(pending, jobs, on_done)
     finally:
+        drop_early_readers()
         progress.close()
     done.update(zip(todo, ran, strict=True))
     logs = [done[i] for i in range(len(tasks))]
     return BatchResult(logs, time.perf_counter() - t0, jobs, opts.engine, recovery)
+
+
+def _read_early(tasks: Sequence[Task], jobs: int, engine: str) -> dict[int, str]:
+    """The digest of a lone local log whose reading child :func:`start_reading` started."""
+    if engine != "local" or len(tasks) != 1 or is_uri(tasks[0].source) or jobs < 2:
+        return {}
+    options = tasks[0].options
+    sha = start_reading(
+        Path(tasks[0].source),
+        jobs,
+        segment_rows=options.get("segment_rows", SEGMENT_ROWS),
+        mapping=options.get("mapping"),
+    )
+    return {0: sha} if sha is not None else {}

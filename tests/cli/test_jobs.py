@@ -272,3 +272,46 @@ def test_a_big_log_s_reading_child_starts_first(
     monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", log.stat().st_size + 1)
     assert main([*run, "--out", str(tmp_path / "s")]) == 0
     assert events == ["child", "log"] * 2 + ["log"]  # read in this process
+
+
+def test_a_lone_big_log_is_read_while_it_is_hashed(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``posetrail run`` of one log read by a child on two cores hands the child its
+    job before the log is hashed (``pipeline.start_reading``): the run takes that child
+    and writes the same store as on one core; a rerun of a current log stops it and
+    processes nothing."""
+    import posetrail.engines.batch as batch
+    import posetrail.pipeline as pipeline
+
+    events: list[str] = []
+    real_reader, real_hash, real_process = pipeline.ChildReader, batch.hash_local, tasks.process_log
+    readers: list[Any] = []
+
+    def reader(*args: Any, **kwargs: Any) -> Any:
+        events.append("child reads")
+        readers.append(real_reader(*args, **kwargs))
+        return readers[-1]
+
+    def hashed(*args: Any, **kwargs: Any) -> Any:
+        events.append("hash")
+        return real_hash(*args, **kwargs)
+
+    def process(*args: Any, **kwargs: Any) -> Any:
+        events.append("log")
+        return real_process(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", 0)
+    monkeypatch.setattr(pipeline, "ChildReader", reader)
+    monkeypatch.setattr(batch, "hash_local", hashed)
+    monkeypatch.setattr(tasks, "process_log", process)
+    run = ["run", str(log), "--no-progress", "--no-recording"]
+    assert main([*run, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0
+    assert events == ["child reads", "log"]  # the digest came with the child
+    assert readers[0].report is not None  # the run's reader was that child
+    assert main([*run, "--jobs", "1", "--out", str(tmp_path / "one")]) == 0
+    assert events == ["child reads", "log", "hash", "log"]
+    assert _data(tmp_path / "two") == _data(tmp_path / "one")
+    assert main([*run, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0  # current
+    assert events == ["child reads", "log", "hash", "log", "child reads"]
+    assert readers[1]._proc is None and not pipeline._early  # stopped, not left behind
