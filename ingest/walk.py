@@ -4,9 +4,10 @@ everything that could not be read counted.
 
 The walk decompresses chunks itself (one damaged chunk, a bad CRC or one that does not
 decompress, is skipped and counted instead of ending the read), up to four ahead on two
-threads while the last one is taken apart and decoded, reads a chunk's messages by its message indexes where
-they agree with it, and keeps everything before a cut (a recorder killed mid-write),
-saying where reading stopped. :mod:`ingest.reader` decodes the pieces as they come.
+threads while the last one is taken apart and decoded, reads a chunk's messages by its
+message indexes where they agree with it, and keeps everything before a cut (a recorder
+killed mid-write), saying where reading stopped. :mod:`ingest.reader` decodes the
+pieces as they come.
 """
 
 from __future__ import annotations
@@ -219,18 +220,21 @@ def _pool() -> ThreadPoolExecutor:
 
 class _Ahead:
     """Chunks decompressed ahead of the walk: the record headers after the walk's are
-    read, ``DEPTH`` chunks at most, and each chunk's decompression is handed to the pool.
+    read, ``DEPTH`` chunks at most (fewer where they would decompress to more than
+    ``BYTES``: one at least), and each chunk's decompression is handed to the pool.
     The look stops at what the walk itself must judge (a record running past the end of
     the file, the data's end, the footer); a chunk not looked at is decompressed by the
     walk when it gets there, as is one whose decompression failed (to the same error)."""
 
     DEPTH = 4
+    BYTES = 32 << 20  # recorders write chunks of 1-4 MiB; some, of tens of MiB
 
     def __init__(self, mm: mmap.mmap, size: int) -> None:
         self.mm, self.size = mm, size
         self.at = len(MAGIC)  # the next record header to look at
         self.done = False
-        self.futures: dict[int, Future[bytes]] = {}  # chunk body position -> its records
+        # chunk body position -> (its records, their size)
+        self.futures: dict[int, tuple[Future[bytes], int]] = {}
 
     def fill(self, pos: int) -> None:
         """Look ahead from ``pos`` (the walk's next record) for as many chunks as fit."""
@@ -246,17 +250,22 @@ class _Ahead:
                 break
             if op == fs.OP_CHUNK:
                 body = self.at + 9
-                self.futures[body] = _pool().submit(fs.decompress_chunk, self.mm, body, length)
+                usize = struct.unpack_from("<Q", self.mm, body + 16)[0] if length >= 24 else 0
+                held = sum(n for _, n in self.futures.values())
+                if self.futures and held + usize > self.BYTES:
+                    break  # looked at again once the walk has taken some
+                future = _pool().submit(fs.decompress_chunk, self.mm, body, length)
+                self.futures[body] = (future, usize)
             self.at = end
 
     def take(self, body: int, length: int) -> bytes:
         """The records of the chunk at ``body``; raises fs.ChunkError."""
-        future = self.futures.pop(body, None)
-        return future.result() if future else fs.decompress_chunk(self.mm, body, length)
+        got = self.futures.pop(body, None)
+        return got[0].result() if got else fs.decompress_chunk(self.mm, body, length)
 
     def close(self) -> None:
         """Drop what the walk did not reach (it stopped early, or its caller did)."""
-        for future in self.futures.values():
+        for future, _ in self.futures.values():
             future.cancel()
         self.futures.clear()
 

@@ -124,3 +124,29 @@ def test_a_walk_left_early_drops_its_look_ahead(log: Path, monkeypatch: pytest.M
     assert looks and looks[0].futures  # chunks were in flight
     segments.close()
     assert not looks[0].futures
+
+
+def test_the_look_ahead_holds_a_bounded_number_of_bytes(
+    log: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Chunks in flight decompress to ``BYTES`` at most (a log of big chunks would
+    otherwise hold ``DEPTH`` of them), and the read is the same."""
+    whole = read_log(log)
+    sizes = [
+        struct.unpack_from("<Q", log.read_bytes(), at + 9 + 16)[0]
+        for at, _ in _chunks(log.read_bytes())
+    ]
+    monkeypatch.setattr(walk._Ahead, "BYTES", 2 * max(sizes) + 1)
+    held: list[int] = []
+    real_fill = walk._Ahead.fill
+
+    def fill(self: walk._Ahead, pos: int) -> None:
+        real_fill(self, pos)
+        held.append(sum(n for _, n in self.futures.values()))
+
+    monkeypatch.setattr(walk._Ahead, "fill", fill)
+    bounded = read_log(log)
+    assert 0 < max(held) <= 2 * max(sizes) + 1
+    for role in Role:
+        assert bounded.tables[role].equals(whole.tables[role]), role
+    assert bounded.report == whole.report
