@@ -452,7 +452,9 @@ _COMMANDS = {
 
 # Commands whose every output is complete and closed when they return, so that the
 # program may end without the interpreter's teardown (see _exit_now).
-_FAST_EXIT = frozenset({"trace"})
+# Commands after which the program ends at once (``_exit_now``); ``run`` on the local
+# engine only (a dask cluster of its own is shut down by the interpreter's exit).
+_FAST_EXIT = frozenset({"trace", "run", "ingest"})
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -487,7 +489,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("posetrail: interrupted", file=sys.stderr)
         code = 130
-    if argv is None and command in _FAST_EXIT:
+    if argv is None and command in _FAST_EXIT and getattr(args, "engine", "local") == "local":
         _exit_now(code)
     return code
 
@@ -496,11 +498,19 @@ def _exit_now(code: int) -> None:
     """End the process at once, skipping the interpreter's teardown.
 
     ``trace`` has by now written its recording to a temporary file, flushed and
-    disconnected the stream (which closes the file) and renamed it into place; what
-    normal exit would add is rerun's at-exit shutdown of its idle threads and the
-    freeing of every module, 0.1-0.6 s. Standard streams are flushed first; if that
+    disconnected the stream (which closes the file) and renamed it into place; ``run``
+    and ``ingest`` have committed their store (or failed, and said so), their children
+    stopped and their thread pools idle. What normal exit would add is rerun's at-exit
+    shutdown of its idle threads and the freeing of every module: 0.1-0.6 s after
+    ``trace``, 0.13-0.17 s after ``run`` of a 1,200-part shift. The spare children a
+    command did not take are stopped and the standard streams flushed first; if that
     fails (a closed pipe), the normal exit path runs and reports it.
     """
+    from ingest import spawn as reading
+    from replay import spawn as recorder
+
+    reading.discard()
+    recorder.discard()
     logging.shutdown()
     try:
         sys.stdout.flush()

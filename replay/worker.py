@@ -26,6 +26,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
@@ -78,6 +79,8 @@ class RecordingWorker:
         self._proc = proc
         self._errors = errors  # the child's stderr: a file, so that it never blocks
         self._sent = False
+        self._writer: threading.Thread | None = None  # the job going down the pipe
+        self._broken = False  # the pipe closed before the whole job was in it
 
     @classmethod
     def start(cls, warm_up: Mapping[str, pa.Schema] | None = None) -> RecordingWorker:
@@ -95,11 +98,13 @@ class RecordingWorker:
         return worker
 
     def _put(self, header: Mapping[str, Any], tables: Mapping[str, pa.Table]) -> None:
+        self._write([json.dumps(header).encode(), *(_ipc(tables[name]) for name in TABLES)])
+
+    def _write(self, frames: list[bytes | pa.Buffer]) -> None:
         stdin = self._proc.stdin
         assert stdin is not None
-        _frame(stdin, json.dumps(header).encode())
-        for name in TABLES:
-            _frame(stdin, memoryview(_ipc(tables[name])))
+        for payload in frames:
+            _frame(stdin, memoryview(payload))
         stdin.flush()
 
     def send(
@@ -114,7 +119,10 @@ class RecordingWorker:
         recording_id: str | None = None,
         max_path_points_per_part: int | None = None,
     ) -> None:
-        """Hand over the job; returns once the child has the tables (not the file)."""
+        """Hand over the job: the tables are encoded here, then written down the pipe
+        on a thread of their own, since the child reads them only once it has imported
+        rerun (it may still be importing; the pipe holds 64 KiB) and this process has
+        its own tables to write meanwhile. :meth:`wait` says whether the child took it."""
         if self._sent:
             raise ReplayError("a recording worker takes one job")
         self._sent = True
@@ -125,31 +133,48 @@ class RecordingWorker:
             "max_path_points_per_part": max_path_points_per_part,
         }
         tables = dict(parts=parts, features=features, programs=programs, path_samples=path_samples)
-        try:
-            self._put(header, tables)
-            self._close_stdin()
-        except (BrokenPipeError, OSError):
-            self.wait()  # raises with what the child said
-            raise ReplayError("the recording worker stopped before it took the job") from None
+        frames = [json.dumps(header).encode(), *(_ipc(tables[name]) for name in TABLES)]
+
+        def write() -> None:
+            try:
+                self._write(frames)
+                self._close_stdin()
+            except (BrokenPipeError, OSError, ValueError):  # ValueError: closed meanwhile
+                self._broken = True
+
+        self._writer = threading.Thread(target=write, name="posetrail-recording-job")
+        self._writer.start()
+
+    def _join_writer(self) -> None:
+        if self._writer is not None:
+            self._writer.join()
+            self._writer = None
 
     def wait(self) -> dict[str, Any]:
         """The child's answer once the recording is written; a ReplayError if it failed."""
+        self._join_writer()
         self._close_stdin()
         assert self._proc.stdout is not None
-        out = self._proc.stdout.read()
-        self._proc.wait()
-        lines = out.decode(errors="replace").strip().splitlines()
         answer: dict[str, Any] = {}
-        if lines:
+        # The answer line, not the child's exit: the file is whole once it is written,
+        # and the interpreter's teardown after it (rerun's, 0.2 s) is nobody's wait.
+        for line in iter(self._proc.stdout.readline, b""):
             try:
-                answer = json.loads(lines[-1])
+                got = json.loads(line)
             except ValueError:
-                answer = {}
-        if self._proc.returncode == 0 and answer.get("ok"):
+                continue  # not the answer (something else the child printed)
+            if isinstance(got, dict) and "ok" in got:
+                answer = got
+                break
+        if answer.get("ok"):
             return answer
+        self._proc.stdout.read()
+        self._proc.wait()
         self._errors.seek(0)
         err = self._errors.read().decode(errors="replace").strip()
         why = answer.get("error") or err[-2000:]
+        if self._broken and not why:
+            why = "it stopped before it took the job"
         raise ReplayError(
             f"the recording worker failed (exit {self._proc.returncode}): {why or 'no output'}"
         )
@@ -161,9 +186,11 @@ class RecordingWorker:
                 stdin.close()
 
     def close(self) -> None:
-        """Stop the child if it is still running (a run that failed before its end)."""
+        """Stop the child if it is still running: a run that failed before its end, or
+        a child that has answered and is still in its interpreter's teardown."""
         if self._proc.poll() is None:
             self._proc.kill()
+        self._join_writer()  # its pipe broken by the kill, if it was still writing
         self._close_stdin()
         self._proc.wait()
         if self._proc.stdout is not None:
@@ -212,6 +239,7 @@ def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
         return 1
     answer = {"ok": True, "size_bytes": summary.size_bytes, "parts": summary.parts}
     stdout.write(json.dumps(answer).encode() + b"\n")
+    stdout.flush()  # the parent goes on from here (the recording is whole)
     return 0
 
 

@@ -315,3 +315,43 @@ def test_a_lone_big_log_is_read_while_it_is_hashed(
     assert main([*run, "--jobs", "2", "--out", str(tmp_path / "two")]) == 0  # current
     assert events == ["child reads", "log", "hash", "log", "child reads"]
     assert readers[1]._proc is None and not pipeline._early  # stopped, not left behind
+
+
+def test_the_program_ends_at_once_and_leaves_nothing_behind(log: Path, tmp_path: Path) -> None:
+    """``posetrail run`` as the program ends without the interpreter's teardown
+    (``cli._exit_now``): its summary is whole on stdout, its exit code the run's, its
+    recording whole, and no child process outlives it; a current log (its prestarted
+    recording child not taken) and a bad log alike."""
+    import subprocess
+
+    from tests.engines.test_batch import _wait_group_gone
+
+    store = tmp_path / "s"
+
+    def program(*args: str | Path) -> subprocess.CompletedProcess[str]:
+        cmd = [sys.executable, "-m", "posetrail", "run", *map(str, args), "--no-progress"]
+        proc = subprocess.Popen(
+            [*cmd, "--out", str(store), "--jobs", "2"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,  # its own process group: its children are in it
+        )
+        out, err = proc.communicate(timeout=300)
+        _wait_group_gone(proc.pid)
+        return subprocess.CompletedProcess(cmd, proc.returncode, out, err)
+
+    done = program(log)
+    assert done.returncode == 0, done.stderr
+    assert "1 processed, 0 skipped" in done.stdout and done.stdout.endswith("\n")
+    assert "path/" in done.stdout  # the last lines: where the outputs are
+    rrd = next((store / "recordings").glob("*.rrd"))
+    rerun = Path(sys.executable).parent / "rerun"
+    stats = subprocess.run([str(rerun), "rrd", "stats", str(rrd)], capture_output=True, check=False)
+    assert stats.returncode == 0, stats.stderr
+    again = program(log)
+    assert again.returncode == 0 and "0 processed, 1 skipped" in again.stdout
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"not mcap at all")
+    bad = program(junk)
+    assert bad.returncode == 1 and "junk.mcap: not an MCAP file" in bad.stderr

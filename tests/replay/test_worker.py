@@ -6,8 +6,10 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
+import pyarrow as pa
 import pytest
 
 from replay import ReplayError, spawn, write_recording
@@ -110,7 +112,7 @@ def test_a_spare_started_ahead_takes_the_job(
         answer = worker.wait()
     finally:
         worker.close()
-    assert len(started) == 1 and started[0].returncode == 0
+    assert len(started) == 1 and started[0].returncode is not None  # answered, then reaped
     assert answer["ok"] and answer["size_bytes"] == (tmp_path / "shift.rrd").stat().st_size
 
 
@@ -127,3 +129,66 @@ def test_a_dead_spare_is_replaced_and_an_untaken_one_killed(
     spawn.prestart()
     spawn.discard()  # the interpreter's exit: the spare nobody took is killed
     assert started[2].returncode is not None and not spawn._spare
+
+
+def _silent_child() -> RecordingWorker:
+    """A worker whose child reads nothing (a child still importing rerun, for as long
+    as the test needs) and then dies."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; time.sleep(60); sys.exit(3)"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    return RecordingWorker(proc, tempfile.TemporaryFile())
+
+
+def _more_than_a_pipe_holds(tables: Tables) -> dict[str, pa.Table]:
+    job = tables.kwargs()
+    job["path_samples"] = pa.concat_tables([job["path_samples"]] * 8)
+    assert sum(_ipc(t).size for t in job.values()) > 1 << 17  # a pipe holds 64 KiB
+    return job
+
+
+def test_the_job_goes_down_the_pipe_while_the_parent_goes_on(
+    tmp_path: Path, tables: Tables
+) -> None:
+    """``send`` returns while the child has not read the job (more than the pipe holds):
+    the parent writes its own tables meanwhile; ``close`` frees the writing thread."""
+    worker = _silent_child()
+    worker.send(tmp_path / "x.rrd", **_more_than_a_pipe_holds(tables), lineage=LINEAGE)
+    writer = worker._writer
+    assert writer is not None and writer.is_alive()  # still writing: send returned
+    worker.close()
+    assert not writer.is_alive() and worker._proc.returncode is not None
+
+
+def test_a_child_gone_before_it_took_the_job_is_an_error(tmp_path: Path, tables: Tables) -> None:
+    worker = _silent_child()
+    worker.send(tmp_path / "x.rrd", **_more_than_a_pipe_holds(tables), lineage=LINEAGE)
+    worker._proc.kill()
+    with pytest.raises(ReplayError, match=r"recording worker failed.*before it took the job"):
+        worker.wait()
+    worker.close()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_answer_is_taken_without_waiting_for_the_child_to_exit() -> None:
+    """The recording is whole once the child answers; its interpreter's teardown after
+    that (0.2 s with rerun loaded) is not waited for, and ``close`` ends it."""
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; print('rerun says hello'); "
+            'print(\'{"ok": true, "size_bytes": 7, "parts": 2}\', flush=True); time.sleep(60)',
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    worker = RecordingWorker(proc, tempfile.TemporaryFile())  # noqa: SIM115 (closed by close)
+    assert worker.wait() == {"ok": True, "size_bytes": 7, "parts": 2}
+    assert proc.poll() is None  # still running: the answer was enough
+    worker.close()
+    assert proc.returncode is not None
