@@ -239,6 +239,11 @@ def main() -> int:
         metavar="TREE",
         help="also time this source tree (e.g. `git archive` of an earlier commit), first --jobs",
     )
+    ap.add_argument(
+        "--before-label",
+        metavar="TEXT",
+        help="what --before is, for RESULTS.md (e.g. `git archive c2844a9`); default its path",
+    )
     ap.add_argument("--no-record", action="store_true", help="print, do not write RESULTS.md")
     ap.add_argument("--write", nargs=3, metavar=("KIND", "ARG", "PATH"), help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -319,7 +324,8 @@ def main() -> int:
         *rows,
     ]
     if len(builds) > 1:
-        before = f"`before`: the source tree {args.before}" if args.before else "this checkout"
+        label = args.before_label or f"the source tree {args.before}"
+        before = f"`before`: {label}" if args.before else "this checkout"
         body += [
             "",
             f"Every build and `--jobs` in the same run, interleaved, best of {args.repeat}"
