@@ -92,6 +92,7 @@ class ChildReader:
         mapping: LogMapping | None = None,
         sha256: str | None = None,
         ahead: int = AHEAD,
+        cores: int | None = None,
     ) -> None:
         # The same checks as a LogReader here, before any child starts (its digest is
         # not needed to read: "" until it is known).
@@ -110,6 +111,7 @@ class ChildReader:
             "sha256": local.sha256,
             "ahead": ahead,
             "spool": self._spool,
+            "cores": cores,
         }
         try:
             assert self._proc.stdin is not None
@@ -197,6 +199,7 @@ def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
             segment_rows=job["segment_rows"],
             mapping=job["mapping"],
             sha256=job["sha256"],
+            cores=job["cores"],
         )
         segments = reader.segments()
         k = 0

@@ -36,7 +36,7 @@ from .mapping import LogMapping
 from .resolve import Resolver
 from .schema import INGEST_REPORT, SCHEMAS, TOPIC_REPORT, Role
 from .validate import check_features
-from .walk import MAGIC, Piece, RawLog, walk
+from .walk import MAGIC, Piece, RawLog, threads_for, walk
 
 I64 = npt.NDArray[np.int64]
 
@@ -469,9 +469,12 @@ class LogReader:
         segment_rows: int | None = None,
         mapping: LogMapping | None = None,
         sha256: str | None = None,
+        cores: int | None = None,
     ) -> None:
         """``sha256``: the file's digest when the caller has computed it already (a
-        batch hashes every log first, to skip the current ones)."""
+        batch hashes every log first, to skip the current ones). ``cores``: what the
+        read may use (its chunks decompressed on up to two threads; None: the
+        machine's cores)."""
         p = Path(path)
         if not p.exists():
             raise UnreadableLogError(str(p), "no such file")
@@ -480,6 +483,7 @@ class LogReader:
             if size < len(MAGIC):
                 raise UnreadableLogError(str(p), f"too short to be MCAP ({size} bytes)")
         self.path = p
+        self.threads = threads_for(cores)
         self.segment_rows = segment_rows
         self.mapping = mapping if mapping else None
         self.report: FileReport | None = None
@@ -610,7 +614,7 @@ class LogReader:
 
         last_cut = -(2**63)
         chunk = 0
-        for chunk_start in walk(self.path, raw):
+        for chunk_start in walk(self.path, raw, self.threads):
             # Decode as we go, so that memory holds decoded columns, not chunk bytes: a
             # few chunks' worth of messages wait at most (the low-rate channels' copied out
             # of their chunks), decoded in one call a channel.
@@ -745,10 +749,13 @@ def _file_report(
     )
 
 
-def read_log(path: str | os.PathLike[str], mapping: LogMapping | None = None) -> IngestResult:
+def read_log(
+    path: str | os.PathLike[str], mapping: LogMapping | None = None, *, cores: int | None = None
+) -> IngestResult:
     """Ingest one MCAP file (or rosbag2 directory) into canonical tables plus its account;
-    ``mapping`` maps a cell's own channels and frames (``ingest.mapping``)."""
-    return LogReader(path, mapping=mapping).read()
+    ``mapping`` maps a cell's own channels and frames (``ingest.mapping``); ``cores`` as
+    :class:`LogReader`'s."""
+    return LogReader(path, mapping=mapping, cores=cores).read()
 
 
 def _split_mapped(mapped: list[pa.Table], cut: int | None) -> pa.Table:

@@ -210,12 +210,20 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
+MAX_THREADS = 2  # more gave nothing on two cores: the walk's own thread is the limit
+
+
+def threads_for(cores: int | None) -> int:
+    """Decompression threads for a reader given ``cores`` (None: the machine's)."""
+    return max(1, min(MAX_THREADS, cores if cores is not None else _cores()))
+
+
 @functools.cache
-def _pool() -> ThreadPoolExecutor:
+def _pool(threads: int) -> ThreadPoolExecutor:
     """The threads that decompress the chunks ahead while the walk takes the last one
-    apart and its caller decodes it (zstd and the CRC release the GIL): two on two cores
-    or more, where a 1M-pose JSON log waited 0.39 s of its 1.0 s for one thread."""
-    return ThreadPoolExecutor(min(2, _cores()), thread_name_prefix="decompress")
+    apart and its caller decodes it (zstd and the CRC release the GIL): on two, a
+    1M-pose JSON log no longer waits 0.39 s of its 1.0 s for one."""
+    return ThreadPoolExecutor(threads, thread_name_prefix="decompress")
 
 
 class _Ahead:
@@ -229,8 +237,9 @@ class _Ahead:
     DEPTH = 4
     BYTES = 32 << 20  # recorders write chunks of 1-4 MiB; some, of tens of MiB
 
-    def __init__(self, mm: mmap.mmap, size: int) -> None:
+    def __init__(self, mm: mmap.mmap, size: int, threads: int = 1) -> None:
         self.mm, self.size = mm, size
+        self.pool = _pool(threads)
         self.at = len(MAGIC)  # the next record header to look at
         self.done = False
         # chunk body position -> (its records, their size)
@@ -254,7 +263,7 @@ class _Ahead:
                 held = sum(n for _, n in self.futures.values())
                 if self.futures and held + usize > self.BYTES:
                     break  # looked at again once the walk has taken some
-                future = _pool().submit(fs.decompress_chunk, self.mm, body, length)
+                future = self.pool.submit(fs.decompress_chunk, self.mm, body, length)
                 self.futures[body] = (future, usize)
             self.at = end
 
@@ -270,8 +279,9 @@ class _Ahead:
         self.futures.clear()
 
 
-def walk(path: Path, raw: RawLog) -> Iterator[int]:
-    """Walk a file's records into ``raw``, yielding after each chunk its start time.
+def walk(path: Path, raw: RawLog, threads: int = 1) -> Iterator[int]:
+    """Walk a file's records into ``raw``, yielding after each chunk its start time;
+    ``threads`` decompress the chunks ahead (:func:`threads_for`).
 
     Between yields the caller may take messages out of ``raw.pending`` (those of channels
     already defined) to decode them as it goes; at the end the rest is attached to the
@@ -285,7 +295,7 @@ def walk(path: Path, raw: RawLog) -> Iterator[int]:
         raise UnreadableLogError(str(path), "not an MCAP file (bad magic)")
     raw.expected = fs.channel_message_counts(mm, size)
     raw.size = size
-    ahead = _Ahead(mm, size)
+    ahead = _Ahead(mm, size, threads)
     try:
         yield from _records(raw, mm, size, ahead)
     finally:

@@ -138,8 +138,12 @@ def _reader(
             del _early[i]
             return early
     if _in_child(source, workers):
-        return ChildReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
-    return LogReader(source, segment_rows=segment_rows, mapping=mapping, sha256=sha256)
+        return ChildReader(
+            source, segment_rows=segment_rows, mapping=mapping, sha256=sha256, cores=workers
+        )
+    return LogReader(
+        source, segment_rows=segment_rows, mapping=mapping, sha256=sha256, cores=workers
+    )
 
 
 # Readers started before their log was hashed, with what they read: (the file, the
@@ -164,7 +168,7 @@ def start_reading(
     try:
         if not _in_child(source, workers):
             return None
-        reader = ChildReader(source, segment_rows=segment_rows, mapping=mapping)
+        reader = ChildReader(source, segment_rows=segment_rows, mapping=mapping, cores=workers)
     except (OSError, IngestError):
         return None
     _early.append(((source.resolve(), segment_rows, id(mapping)), reader))

@@ -150,3 +150,22 @@ def test_the_look_ahead_holds_a_bounded_number_of_bytes(
     for role in Role:
         assert bounded.tables[role].equals(whole.tables[role]), role
     assert bounded.report == whole.report
+
+
+@pytest.mark.parametrize(("cores", "threads"), [(1, 1), (2, 2), (8, 2)])
+def test_a_read_decompresses_on_the_cores_it_is_given(
+    log: Path, monkeypatch: pytest.MonkeyPatch, cores: int, threads: int
+) -> None:
+    """``--jobs 1`` (a batch of as many logs as jobs) decompresses on one thread; a log
+    given two cores or more, on two."""
+    pools: list[int] = []
+    real_init = walk._Ahead.__init__
+
+    def init(self: walk._Ahead, mm: object, size: int, n: int = 1) -> None:
+        real_init(self, mm, size, n)  # type: ignore[arg-type]
+        pools.append(self.pool._max_workers)
+
+    monkeypatch.setattr(walk._Ahead, "__init__", init)
+    got = read_log(log, cores=cores)
+    assert pools == [threads]
+    assert got.tables[Role.TCP_POSE].equals(read_log(log, cores=1).tables[Role.TCP_POSE])
