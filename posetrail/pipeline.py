@@ -281,8 +281,6 @@ def process_log(
     from correct import schema as out
     from correct.schema import Provenance
 
-    from .controllers import ROBOT_PROGRAMS_DATASET, merge_programs
-
     display_schema = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
     reader = _reader(source, segment_rows, mapping, source_sha256, workers)
     try:
@@ -320,6 +318,8 @@ def process_log(
             def correct_segment(tables: dict[Role, pa.Table]) -> pa.Table:
                 """Correct one segment, keep its per-part tables; its executed path."""
                 if extra_programs is not None:  # nominal programs from RAPID / KRL files
+                    from .controllers import merge_programs  # with --program only
+
                     tables, got = merge_programs(tables, extra_programs, provenance)
                     resolved.append(got)
                 result = correct_log(tables, provenance, config)
@@ -414,6 +414,8 @@ def process_log(
                 tx.add_table("ingest", files)
                 tx.add_table("ingest_topics", topics)
                 if resolved:
+                    from .controllers import ROBOT_PROGRAMS_DATASET
+
                     tx.add_table(ROBOT_PROGRAMS_DATASET, _unique_rows(resolved))
                 if recording and scratch is not None:
                     if recorder is not None:

@@ -17,6 +17,8 @@ from posetrail.cli import main
 code = main({argv!r})
 assert code == 0, code
 assert "pandas" not in sys.modules, "a command imported pandas"
+# nor the controller file parsers, without --program (10 ms of a 1-s run)
+assert "posetrail.controllers" not in sys.modules, "a command imported the controllers"
 import pyarrow as pa
 assert type(pa.table({{"a": [1]}}).to_pandas()).__name__ == "DataFrame"  # importable again
 """
