@@ -115,13 +115,21 @@ def split_partitions(
         label_of[seq] = f"{DATE_KEY}={_utc_date(start)}/{FIXTURE_KEY}={partition_value(fixture)}"
     seqs = np.asarray(table.column("part_seq").to_numpy(zero_copy_only=False), dtype=np.int64)
     uniq, inverse = np.unique(seqs, return_inverse=True)
-    labels = np.array([label_of.get(int(s), unknown) for s in uniq], dtype=object)
-    row_labels = labels[inverse]
-    out = []
-    for label in sorted(set(labels.tolist())):
-        mask = pa.array(row_labels == label)
-        out.append((rel(label), table.filter(mask)))
-    return out
+    labels = [label_of.get(int(s), unknown) for s in uniq]
+    names = sorted(set(labels))
+    if len(names) == 1:  # one fixture, one day: the table as it is
+        return [(rel(names[0]), table)]
+    # Each row's partition as a number; the rows of each partition, in table order, by
+    # one stable sort and one take of the table (not a filter of it per partition).
+    number = {name: i for i, name in enumerate(names)}
+    codes = np.array([number[label] for label in labels], dtype=np.int64)[inverse]
+    order = np.argsort(codes, kind="stable")
+    bounds = np.searchsorted(codes[order], np.arange(len(names) + 1)).tolist()
+    taken = table.take(pa.array(order))
+    return [
+        (rel(name), taken.slice(a, b - a))
+        for name, a, b in zip(names, bounds[:-1], bounds[1:], strict=True)
+    ]
 
 
 # ---------------------------------------------------------------------- module API
