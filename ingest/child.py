@@ -32,7 +32,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
@@ -41,7 +41,7 @@ import pyarrow as pa
 from ingest.errors import IngestError
 from ingest.pandas_probe import pandas_withheld
 from ingest.reader import FileReport, LogReader, sha256_of
-from ingest.schema import Role
+from ingest.schema import Role, empty
 from ingest.spawn import spawn
 
 if TYPE_CHECKING:
@@ -93,7 +93,12 @@ class ChildReader:
         sha256: str | None = None,
         ahead: int = AHEAD,
         cores: int | None = None,
+        roles: Collection[Role] | None = None,
     ) -> None:
+        """``roles``: the tables this process takes (None: all). The child decodes and
+        accounts for every message as before, and hands over only these; the others
+        come as empty tables (a run has no use for the joint states, the largest of a
+        shift's tables: 368 MiB of the 8-hour shift's 573 MiB of columns)."""
         # The same checks as a LogReader here, before any child starts (its digest is
         # not needed to read: "" until it is known).
         local = LogReader(path, segment_rows=segment_rows, mapping=mapping, sha256=sha256 or "")
@@ -112,6 +117,7 @@ class ChildReader:
             "ahead": ahead,
             "spool": self._spool,
             "cores": cores,
+            "roles": None if roles is None else sorted(r.value for r in roles),
         }
         try:
             assert self._proc.stdin is not None
@@ -141,6 +147,8 @@ class ChildReader:
                     ) from None
                 if message[0] == "segment":
                     tables = {Role(role): _load(file) for role, file in message[2].items()}
+                    for role in Role:  # those not handed over
+                        tables.setdefault(role, empty(role))
                     self.last_segment = message[3]
                     yield tables
                     del tables
@@ -212,6 +220,7 @@ def _serve(stdin: IO[bytes], stdout: IO[bytes]) -> int:
             files = {
                 role.value: _write(table, spool / f"{k}-{role.value}.arrow")
                 for role, table in segment.items()
+                if job["roles"] is None or role.value in job["roles"]
             }
             del segment
             _send(stdout, ("segment", k, files, reader.last_segment))

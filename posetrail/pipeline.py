@@ -124,22 +124,33 @@ def _in_child(source: Path, workers: int) -> bool:
     return workers > 1 and source.is_file() and source.stat().st_size >= CHILD_READER_BYTES
 
 
+# The tables a run uses (the joint states are decoded and accounted for, not used).
+_RUN_ROLES = frozenset(Role) - {Role.JOINT_STATE}
+
+
 def _reader(
     source: Path,
     segment_rows: int | None,
     mapping: LogMapping | None,
     sha256: str | None,
     workers: int,
+    roles: frozenset[Role] | None = None,
 ) -> LogReader | ChildReader:
     """The log's reader: in this process, or with a spare core and a big log, a child
-    (the one :func:`start_reading` started for it, if it did)."""
+    (the one :func:`start_reading` started for it, if it did) that hands over the tables
+    of ``roles`` only (None: all)."""
     for i, (key, early) in enumerate(_early):
-        if key == (source.resolve(), segment_rows, id(mapping)) and sha256 == early.sha256:
+        if key == (source.resolve(), segment_rows, id(mapping), roles) and sha256 == early.sha256:
             del _early[i]
             return early
     if _in_child(source, workers):
         return ChildReader(
-            source, segment_rows=segment_rows, mapping=mapping, sha256=sha256, cores=workers
+            source,
+            segment_rows=segment_rows,
+            mapping=mapping,
+            sha256=sha256,
+            cores=workers,
+            roles=roles,
         )
     return LogReader(
         source, segment_rows=segment_rows, mapping=mapping, sha256=sha256, cores=workers
@@ -147,8 +158,8 @@ def _reader(
 
 
 # Readers started before their log was hashed, with what they read: (the file, the
-# segment rows, the mapping's id), until :func:`process_log` takes one.
-_early: list[tuple[tuple[Path, int | None, int], ChildReader]] = []
+# segment rows, the mapping's id, the roles handed over), until process_log takes one.
+_early: list[tuple[tuple[Path, int | None, int, frozenset[Role] | None], ChildReader]] = []
 
 
 def start_reading(
@@ -168,10 +179,12 @@ def start_reading(
     try:
         if not _in_child(source, workers):
             return None
-        reader = ChildReader(source, segment_rows=segment_rows, mapping=mapping, cores=workers)
+        reader = ChildReader(
+            source, segment_rows=segment_rows, mapping=mapping, cores=workers, roles=_RUN_ROLES
+        )
     except (OSError, IngestError):
         return None
-    _early.append(((source.resolve(), segment_rows, id(mapping)), reader))
+    _early.append(((source.resolve(), segment_rows, id(mapping), _RUN_ROLES), reader))
     return reader.sha256
 
 
@@ -282,7 +295,7 @@ def process_log(
     from correct.schema import Provenance
 
     display_schema = pa.schema([out.PATH.field(c) for c in _DISPLAY_COLUMNS])
-    reader = _reader(source, segment_rows, mapping, source_sha256, workers)
+    reader = _reader(source, segment_rows, mapping, source_sha256, workers, _RUN_ROLES)
     try:
         sha = reader.sha256
         chash = config_hash(config)

@@ -12,6 +12,7 @@ import pytest
 from ingest.child import ChildReader
 from ingest.errors import IngestError, UnreadableLogError
 from ingest.reader import LogReader
+from ingest.schema import Role
 from tests.store.test_store import write_shift
 
 SEGMENT_ROWS = 4_000
@@ -33,6 +34,24 @@ def test_child_gives_the_same_segments_and_report(log: Path) -> None:
         assert a.keys() == b.keys()
         for role in a:
             assert b[role].equals(a[role], check_metadata=True), role
+    assert there.report == here.report
+
+
+def test_a_child_hands_over_the_roles_asked_for_and_accounts_for_all(log: Path) -> None:
+    """A run takes no joint states: the child decodes and counts them (the same report)
+    and hands over the other tables; the joint states come as empty tables."""
+    here = LogReader(log, segment_rows=SEGMENT_ROWS)
+    roles = frozenset(Role) - {Role.JOINT_STATE}
+    there = ChildReader(log, segment_rows=SEGMENT_ROWS, roles=roles)
+    mine, theirs = list(here.segments()), list(there.segments())
+    assert len(mine) == len(theirs) >= 3
+    assert sum(s[Role.JOINT_STATE].num_rows for s in mine) > 0
+    for a, b in zip(mine, theirs, strict=True):
+        assert a.keys() == b.keys()
+        for role in roles:
+            assert b[role].equals(a[role], check_metadata=True), role
+        assert b[Role.JOINT_STATE].num_rows == 0
+        assert b[Role.JOINT_STATE].schema == a[Role.JOINT_STATE].schema
     assert there.report == here.report
 
 
