@@ -27,6 +27,7 @@ import contextlib
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -181,8 +182,10 @@ class Build:
 
 
 def measure(log: Path, root: Path, repeat: int, builds: list[Build]) -> dict[str, float]:
-    """Best of ``repeat`` of each command, interleaved; peak RSS of the best run."""
+    """Best of ``repeat`` of each command, interleaved; peak RSS of the best run; the
+    median of each command's times (on a noisy shared machine the best is luck)."""
     best: dict[str, tuple[float, float]] = {}
+    samples: dict[str, list[float]] = {}  # every time of each command, for the medians
     chunks = -1
     for _ in range(repeat):
         cmds: list[tuple[str, list[str], dict[str, str] | None]] = [
@@ -196,13 +199,15 @@ def measure(log: Path, root: Path, repeat: int, builds: list[Build]) -> dict[str
             for store in ("s1", "s2"):
                 shutil.rmtree(root / store, ignore_errors=True)
             seconds, rss, _ = timed(cmd, env)
+            samples.setdefault(name, []).append(seconds)
             if name not in best or seconds < best[name][0]:
                 best[name] = (seconds, rss)
             if name == "run0":
                 (rrd,) = (root / "s1" / "recordings").glob("*.rrd")
                 chunks = _chunks(rrd)
     out = {f"{k}_s": v[0] for k, v in best.items()} | {f"{k}_mib": v[1] for k, v in best.items()}
-    return out | {"chunks": chunks}
+    medians = {f"{k}_med": statistics.median(v) for k, v in samples.items()}
+    return out | medians | {"chunks": chunks}
 
 
 def _info(log: Path) -> tuple[int, int]:
@@ -302,6 +307,7 @@ def main() -> int:
                     f" {m[f'run{i}_s']:.2f} s ({m[f'run{i}_s'] / conv:.2f}×) |"
                     f" {m[f'bare{i}_s']:.2f} s ({m[f'bare{i}_s'] / conv:.2f}×) |"
                     f" {m[f'run{i}_mib']:.0f} / {m[f'bare{i}_mib']:.0f} MiB |"
+                    f" {m[f'run{i}_med']:.2f} s ({m[f'run{i}_med'] / m['convert_med']:.2f}×) |"
                 )
                 print(ab[-1], flush=True)
     body = [
@@ -328,12 +334,12 @@ def main() -> int:
         before = f"`before`: {label}" if args.before else "this checkout"
         body += [
             "",
-            f"Every build and `--jobs` in the same run, interleaved, best of {args.repeat}"
-            f" ({before}):",
+            f"Every build and `--jobs` in the same run, interleaved, best and median of"
+            f" {args.repeat} ({before}):",
             "",
             "| shift | build | `rerun mcap convert` | run | run, no recording"
-            " | peak RSS (run / no rec.) |",
-            "|---|---|---|---|---|---|",
+            " | peak RSS (run / no rec.) | run, median (vs the converter's median) |",
+            "|---|---|---|---|---|---|---|",
             *ab,
         ]
     if not args.no_record:
