@@ -91,6 +91,38 @@ def test_mapped_cell_log_matches_the_native_log(
     assert sum(v is not None for v in got["path_max_mm"]) >= 8
 
 
+def test_a_mapped_log_s_early_reading_child_is_the_one_the_run_takes(
+    shift_logs: tuple[Path, dict[str, CellLog]],
+    native_parts: dict[str, list[object]],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A cell log read by a child on two cores: the child started before the hash
+    (``pipeline.start_reading``, with the mapping of ``--config``) is the run's reader,
+    one child in all, and the parts are the native log's."""
+    import posetrail.pipeline as pipeline
+    from posetrail.cli import main
+
+    readers: list[object] = []
+    real = pipeline.ChildReader
+
+    def spy(*args: object, **kwargs: object) -> object:
+        readers.append(reader := real(*args, **kwargs))  # type: ignore[arg-type]
+        return reader
+
+    monkeypatch.setattr(pipeline, "CHILD_READER_BYTES", 0)
+    monkeypatch.setattr(pipeline, "ChildReader", spy)
+    cell = shift_logs[1]["ros2"]
+    store = tmp_path / "store"
+    args = ["run", str(cell.log_path), "--out", str(store), "--config", str(cell.config_path)]
+    programs = ["--program", *map(str, cell.program_paths)]
+    assert main([*args, *programs, "--jobs", "2", "--no-recording", "--no-progress"]) == 0
+    assert len(readers) == 1 and not pipeline._early
+    got = _parts(store)
+    assert got["part_id"] == native_parts["part_id"]
+    assert got["status"] == native_parts["status"]
+
+
 def test_ros2_cell_log_is_not_read_without_its_mapping(
     shift_logs: tuple[Path, dict[str, CellLog]], tmp_path: Path
 ) -> None:
