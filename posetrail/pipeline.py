@@ -140,7 +140,7 @@ def _reader(
     (the one :func:`start_reading` started for it, if it did) that hands over the tables
     of ``roles`` only (None: all)."""
     for i, (key, early) in enumerate(_early):
-        if key == (source.resolve(), segment_rows, id(mapping), roles) and sha256 == early.sha256:
+        if key == _early_key(source, segment_rows, mapping, roles) and sha256 == early.sha256:
             del _early[i]
             return early
     if _in_child(source, workers):
@@ -159,7 +159,17 @@ def _reader(
 
 # Readers started before their log was hashed, with what they read: (the file, the
 # segment rows, the mapping's id, the roles handed over), until process_log takes one.
-_early: list[tuple[tuple[Path, int | None, int, frozenset[Role] | None], ChildReader]] = []
+_EarlyKey = tuple[Path, int | None, int, frozenset[Role] | None]
+_early: list[tuple[_EarlyKey, ChildReader]] = []
+
+
+def _early_key(
+    source: Path,
+    segment_rows: int | None,
+    mapping: LogMapping | None,
+    roles: frozenset[Role] | None,
+) -> _EarlyKey:
+    return source.resolve(), segment_rows, id(mapping), roles
 
 
 def start_reading(
@@ -184,7 +194,7 @@ def start_reading(
         )
     except (OSError, IngestError):
         return None
-    _early.append(((source.resolve(), segment_rows, id(mapping), _RUN_ROLES), reader))
+    _early.append((_early_key(source, segment_rows, mapping, _RUN_ROLES), reader))
     return reader.sha256
 
 

@@ -72,6 +72,11 @@ def _ipc(table: pa.Table) -> pa.Buffer:
     return sink.getvalue()
 
 
+def _frames(header: Mapping[str, Any], tables: Mapping[str, pa.Table]) -> list[bytes | pa.Buffer]:
+    """One job's frames: the header's JSON, then each table as an Arrow IPC stream."""
+    return [json.dumps(header).encode(), *(_ipc(tables[name]) for name in TABLES)]
+
+
 class RecordingWorker:
     """One child process that writes one recording (see the module docstring)."""
 
@@ -98,7 +103,7 @@ class RecordingWorker:
         return worker
 
     def _put(self, header: Mapping[str, Any], tables: Mapping[str, pa.Table]) -> None:
-        self._write([json.dumps(header).encode(), *(_ipc(tables[name]) for name in TABLES)])
+        self._write(_frames(header, tables))
 
     def _write(self, frames: list[bytes | pa.Buffer]) -> None:
         stdin = self._proc.stdin
@@ -133,7 +138,7 @@ class RecordingWorker:
             "max_path_points_per_part": max_path_points_per_part,
         }
         tables = dict(parts=parts, features=features, programs=programs, path_samples=path_samples)
-        frames = [json.dumps(header).encode(), *(_ipc(tables[name]) for name in TABLES)]
+        frames = _frames(header, tables)
 
         def write() -> None:
             try:
